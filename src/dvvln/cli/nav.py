@@ -1,0 +1,114 @@
+"""`dvvln score` and `dvvln baseline`: scoring submissions and reference agents."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from dvvln.cli.common import DataOption, data_root_or_exit
+from dvvln.env import data_root as layout
+from dvvln.env.agents import make_agent, run_agent
+from dvvln.env.datasets import load_annotations, load_episodes
+from dvvln.env.errors import DataFormatError, SubmissionError
+from dvvln.env.graph import GraphStore
+from dvvln.env.nav_env import NavEnv
+from dvvln.env.objects import BBoxIndex
+from dvvln.env.observations import NavGPTObjects, ObservationBuilder, caption_source
+from dvvln.env.submission import read_submission, score_predictions, write_submission
+
+
+def _print_metrics(metrics: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{metrics['episodes']} episodes")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("95% CI", justify="right")
+    for key in ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS"):
+        low, high = metrics.get("CI", {}).get(key, (float("nan"), float("nan")))
+        table.add_row(key, f"{metrics[key]:.2f}", f"[{low:.2f}, {high:.2f}]")
+    Console().print(table)
+
+
+def score(
+    connectivity: Path = typer.Option(..., "--connectivity", help="Directory of <scan>_connectivity.json files."),
+    annotations: Path = typer.Option(..., "--annotations", help="Annotation file of the split (R2R/REVERIE JSON, RxR JSONL)."),
+    preds: Path = typer.Option(..., "--preds", help="Submission: [{instr_id, trajectory: [[vp, heading, elevation], ...]}]."),
+    dataset: str = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie."),
+    bbox: Optional[Path] = typer.Option(None, "--bbox", help="REVERIE BBox directory (default: <annotations dir>/BBox)."),
+    partial: bool = typer.Option(False, "--partial", help="Score only the submitted episodes instead of failing on missing ones."),
+    per_episode: Optional[Path] = typer.Option(None, "--per-episode", help="Also write per-episode scores (JSON lines)."),
+    bootstrap: int = typer.Option(1000, "--bootstrap", help="Bootstrap resamples for the 95% intervals (0 = none)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Score a submission: TL NE SR OSR SPL nDTW SDTW CLS with 95% bootstrap intervals."""
+    try:
+        episodes = load_annotations(annotations, dataset)
+        graphs = GraphStore(connectivity)
+        bbox_index = None
+        if dataset.lower() == "reverie":
+            bbox_dir = bbox or _default_bbox(annotations)
+            bbox_index = BBoxIndex(bbox_dir)
+        predictions = read_submission(preds)
+        scores, metrics = score_predictions(predictions, episodes, graphs, bbox_index, partial=partial, bootstrap=bootstrap)
+    except (SubmissionError, DataFormatError, FileNotFoundError, KeyError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+    if per_episode is not None:
+        from dvvln.env.submission import atomic_write_text
+
+        atomic_write_text(per_episode, "".join(json.dumps(s.as_dict()) + "\n" for s in scores))
+    if as_json:
+        typer.echo(json.dumps(metrics))
+    else:
+        _print_metrics(metrics)
+
+
+def _default_bbox(annotations: Path) -> Path:
+    for candidate in (annotations.parent / "BBox", annotations.parent.parent / "BBox"):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f"no BBox directory next to {annotations}; pass --bbox")
+
+
+def baseline(
+    agent: str = typer.Option("oracle", "--agent", help="oracle, random or heuristic."),
+    data: Optional[Path] = DataOption,
+    dataset: str = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie."),
+    split: str = typer.Option("val_seen", "--split", help="Split name, e.g. train, val_seen, val_unseen."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="Annotation file overriding the split file."),
+    out: Path = typer.Option(..., "--out", help="Where to write the submission JSON."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random walk."),
+    moves: int = typer.Option(4, "--moves", help="Moves before the heuristic agent stops."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
+    captions: str = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized, navgpt, navcot."),
+    show_metrics: bool = typer.Option(True, "--score/--no-score", help="Score the run when the split has reference paths."),
+) -> None:
+    """Run a reference agent (shortest-path oracle, seeded random walk, forward heuristic) and write a submission."""
+    root = data_root_or_exit(data)
+    try:
+        episodes = load_episodes(root, dataset, split, annotations)
+    except (FileNotFoundError, DataFormatError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+    if limit is not None:
+        episodes = episodes[:limit]
+    graphs = GraphStore(layout.connectivity_dir(root))
+    observer = ObservationBuilder(caption_source(root, captions), NavGPTObjects(root))
+    env = NavEnv(episodes, graphs, observer)
+    trajectories = run_agent(env, make_agent(agent, seed=seed, moves=moves))
+    write_submission(out, trajectories)
+    typer.echo(f"wrote {len(trajectories)} trajectories to {out}")
+    if show_metrics:
+        bbox_index = BBoxIndex(layout.bbox_dir(root)) if dataset.lower() == "reverie" else None
+        _, metrics = score_predictions(read_submission(out), episodes, graphs, bbox_index, partial=True)
+        _print_metrics(metrics)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("score")(score)
+    app.command("baseline")(baseline)

@@ -1,0 +1,75 @@
+import json
+import math
+
+import pytest
+
+from dvvln.env.agents import ForwardHeuristicAgent, RandomWalkAgent, ShortestPathAgent, run_agent
+from dvvln.env.datasets import Episode, load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.nav_env import NavEnv
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.submission import read_submission, score_predictions, write_submission
+
+
+def _env(root, episodes=None):
+    graphs = GraphStore(root / "matterport" / "connectivity")
+    episodes = episodes if episodes is not None else load_episodes(root, "r2r", "val_seen")
+    return NavEnv(episodes, graphs, ObservationBuilder(NavGPTCaptions(root))), graphs, episodes
+
+
+def test_heading_follows_the_move(line_world):
+    env, _, _ = _env(line_world)
+    env.step({0: "B"})  # A -> B (north)
+    assert env.states[0].viewpoint == "B" and env.states[0].heading == pytest.approx(0.0)
+    obs = env.observe(0)
+    right = [o for o in obs.options if o.viewpoint == "E"][0]
+    assert right.direction == "turn right"
+    env.step({0: right.letter})
+    assert env.states[0].heading == pytest.approx(math.pi / 2)
+    assert env.states[0].history == ["go forward to an area with no caption", "turn right to an area with no caption"]
+    env.step({0: "A"})
+    assert env.states[0].done and env.states[0].ended_by == "agent"
+    assert [p[0] for p in env.trajectories()["7_0"]] == ["A", "B", "E"]
+    with pytest.raises(RuntimeError):
+        env.step({0: "A"})
+
+
+def test_step_limit_forces_stop(line_world):
+    episode = Episode("x", "r2r", "scanA", "A", 0.0, "pace", ["A", "B"], "1", "B", max_steps=4)
+    env, _, _ = _env(line_world, [episode])
+    for _ in range(3):
+        assert not env.states[0].done
+        env.step({0: env.observe(0).option_for_viewpoint("B" if env.states[0].viewpoint == "A" else "A").letter})
+    assert env.states[0].done and env.states[0].ended_by == "step_limit"
+    assert env.states[0].moves == 3
+
+
+def test_invalid_action_is_clear(line_world):
+    env, _, _ = _env(line_world)
+    with pytest.raises(ValueError, match="'Z' is not one of"):
+        env.step({0: "Z"})
+
+
+def test_oracle_scores_perfectly(line_world, tmp_path):
+    env, graphs, episodes = _env(line_world)
+    trajectories = run_agent(env, ShortestPathAgent())
+    write_submission(tmp_path / "sub.json", trajectories)
+    _, metrics = score_predictions(read_submission(tmp_path / "sub.json"), episodes, graphs)
+    assert metrics["SR"] == 100.0 and metrics["SPL"] == 100.0 and metrics["NE"] == 0.0
+
+
+def test_random_walk_is_seeded(line_world):
+    runs = []
+    for seed in (1, 1, 2):
+        env, _, _ = _env(line_world)
+        runs.append(run_agent(env, RandomWalkAgent(seed=seed)))
+    assert runs[0] == runs[1]
+    assert all(len(t) >= 2 for t in runs[0].values())  # at least one move
+
+
+def test_heuristic_goes_forward_and_stops(line_world):
+    env, _, _ = _env(line_world)
+    trajectories = run_agent(env, ForwardHeuristicAgent(moves=2))
+    assert [p[0] for p in trajectories["7_0"]] == ["A", "B", "C"]
+    # from E facing west (4.71 rad): B is ahead, then A/C are left/right; it prefers the smaller turn
+    assert [p[0] for p in trajectories["8_0"]][:2] == ["E", "B"]

@@ -1,0 +1,105 @@
+import json
+import math
+
+import pytest
+
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import (
+    MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, ObservationBuilder, direction_phrase, option_letter, sector_index,
+)
+
+D = math.radians
+
+
+@pytest.mark.parametrize(
+    "dh, de, expected",
+    [
+        (0.0, 0.0, "go forward"),
+        (D(30.0), 0.0, "go forward"),
+        (-D(30.0), 0.0, "go forward"),
+        (D(30.01), 0.0, "turn right"),
+        (-D(30.01), 0.0, "turn left"),
+        (D(90.0), 0.0, "turn right"),
+        (-D(90.0), 0.0, "turn left"),
+        (D(90.01), 0.0, "go back"),
+        (-D(90.01), 0.0, "go back"),
+        (D(180.0), 0.0, "go back"),
+        (D(350.0), 0.0, "go forward"),  # wraps to -10 degrees
+        (D(200.0), 0.0, "go back"),
+        (D(270.0), 0.0, "turn left"),  # wraps to -90
+        (0.0, D(15.0), "go forward"),
+        (0.0, D(15.01), "go up"),
+        (D(170.0), -D(15.01), "go down"),
+        (D(100.0), -D(15.0), "go back"),
+    ],
+)
+def test_direction_thresholds(dh, de, expected):
+    assert direction_phrase(dh, de) == expected
+
+
+def test_sector_index_centred():
+    assert sector_index(D(22.4), 8) == 0
+    assert sector_index(D(22.6), 8) == 1
+    assert sector_index(D(-22.4), 8) == 0
+    assert sector_index(D(337.6), 8) == 0
+    assert sector_index(D(15.1), 12) == 1
+
+
+def test_option_letters():
+    assert [option_letter(i) for i in (0, 1, 25, 26, 27)] == ["A", "B", "Z", "AA", "AB"]
+
+
+def _navgpt(root, scan, captions):
+    folder = root / "NavGPT" / "observations_list_summarized"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{scan}.json").write_text(json.dumps(captions))
+    full = root / "NavGPT" / "observations_list"
+    full.mkdir(parents=True, exist_ok=True)
+    (full / f"{scan}.json").write_text(
+        json.dumps({vp: [f"down: floor {i}\nmiddle: {c}\ntop: ceiling {i}" for i, c in enumerate(v)] for vp, v in captions.items()})
+    )
+
+
+def test_observation_options_navgpt(line_world):
+    sectors = [f"sector {i} view." for i in range(8)]
+    _navgpt(line_world, "scanA", {"B": sectors})
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    builder = ObservationBuilder(NavGPTCaptions(line_world))
+    # at B facing north (+y): C ahead, A behind, E to the right (east)
+    obs = builder.observe(graph, "B", heading=0.0)
+    texts = [o.text for o in obs.options]
+    assert texts[0] == "A. stop"
+    assert texts[1:] == ["B. go forward to sector 0 view", "C. turn right to sector 2 view", "D. go back to sector 4 view"]
+    assert obs.text().startswith("[A. stop, B. go forward")
+    assert obs.missing_captions == 0
+    # facing east the same neighbours read differently
+    obs = builder.observe(graph, "B", heading=math.pi / 2)
+    assert [o.action_text for o in obs.options[1:]] == [
+        "turn left to sector 0 view", "go forward to sector 2 view", "turn right to sector 4 view",
+    ]
+    full = ObservationBuilder(NavGPTCaptions(line_world, summarized=False)).observe(graph, "B", 0.0)
+    assert full.options[1].caption == "sector 0 view"
+
+
+def test_missing_captions_are_counted(line_world):
+    _navgpt(line_world, "scanA", {"B": [f"s{i}" for i in range(8)]})
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    builder = ObservationBuilder(NavGPTCaptions(line_world))
+    obs = builder.observe(graph, "C", 0.0)  # C has no captions at all
+    assert obs.missing_captions == 2
+    assert all(o.caption == MISSING_CAPTION and o.caption_missing for o in obs.options[1:])
+    assert builder.counts["missing_captions"] == 2
+
+
+def test_navcot_36_view_layout(line_world):
+    scan, vp = "scanA", "B"
+    folder = line_world / "NavCoT" / "captions" / scan / vp
+    folder.mkdir(parents=True)
+    views = {f"{scan}_{vp}_{ix}": f"view {ix}" for ix in range(36)}
+    (folder / f"{scan}_{vp}.json").write_text(json.dumps(views))
+    graph = GraphStore(line_world / "matterport" / "connectivity").get(scan)
+    obs = ObservationBuilder(NavCoTCaptions(line_world)).observe(graph, vp, 0.0)
+    # level row is 12..23: north -> 12, east (90 deg) -> 15, south -> 18
+    assert [o.caption for o in obs.options[1:]] == ["view 12", "view 15", "view 18"]
+    assert NavCoTCaptions.view_index(0.0, D(-30)) == 0
+    assert NavCoTCaptions.view_index(D(330), D(30)) == 35
