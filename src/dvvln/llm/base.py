@@ -59,6 +59,14 @@ class GenerationRequest:
     seed: int = 0
 
 
+def prompt_seed(seed: int, prompt: str, index: int = 0) -> int:
+    """A 63-bit seed for one prompt (and sample index) of a call, independent of the batch."""
+    import hashlib
+
+    digest = hashlib.sha256(f"{seed}\x00{index}\x00{prompt}".encode("utf-8")).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
 @runtime_checkable
 class LLMBackend(Protocol):
     """Batched text generation and continuation scoring."""
@@ -79,6 +87,12 @@ class LLMBackend(Protocol):
         """Return ``n`` completions for every prompt (outer list aligned with prompts).
 
         Completions are cut before the first stop string (the stop string excluded).
+
+        Reproducibility contract: the samples for a prompt depend only on (seed, the
+        prompt text, the sample index, the settings), never on which other prompts share
+        the batch or their order. Backends derive a per-prompt stream, e.g. with
+        :func:`prompt_seed`. This is what makes resumed and sharded runs identical to
+        one uninterrupted run.
         """
         ...
 

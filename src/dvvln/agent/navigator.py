@@ -1,0 +1,130 @@
+"""The DV-VLN decision procedure, batched over many episodes.
+
+Per step: sample K chain-of-thought answers per episode (one backend call for all
+episodes), keep the distinct parsable actions in decoding order, execute at once when
+they all agree, and otherwise let the selector verify and choose (one call per
+verifier for all episodes).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
+from dvvln.agent.parser import FALLBACK_RULE, parse_cot
+from dvvln.agent.prompts import build_navigation_prompt
+from dvvln.agent.selectors import Selector, derive_seed
+from dvvln.agent.verification import Candidate, DecisionContext
+from dvvln.env.observations import Observation
+from dvvln.llm.base import LLMBackend
+
+__all__ = ["Navigator", "NavigatorConfig", "Decision", "FALLBACK_RULE", "forward_fallback"]
+
+
+@dataclass
+class NavigatorConfig:
+    top_p: float = 0.95
+    max_new_tokens: int = 40
+    in_context_example: bool = True
+    seed: int = 0
+
+
+@dataclass
+class Decision:
+    letter: str
+    candidates: list[Candidate]
+    samples: list[str]
+    verified: bool = False
+    skipped: bool = False  # all samples agreed: executed with no verification
+    fallback: bool = False  # no parsable sample: the documented fallback rule was used
+
+    def trace(self, context: DecisionContext) -> dict:
+        return {
+            "step": context.step, "viewpoint": context.observation.viewpoint, "options": context.option_texts,
+            "samples": self.samples, "candidates": [c.trace() for c in self.candidates], "choice": self.letter,
+            "verified": self.verified, "skipped": self.skipped, "fallback": self.fallback,
+        }
+
+
+def forward_fallback(observation: Observation) -> str:
+    """Documented rule for a step with no parsable sample: the smallest turn, else stop."""
+    moves = [o for o in observation.options if not o.is_stop]
+    if not moves:
+        return "A"
+    return min(moves, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
+
+
+class Navigator:
+    def __init__(self, backend: LLMBackend, selector: Selector, extractor: Optional[EntityExtractor] = None,
+                 config: Optional[NavigatorConfig] = None):
+        self.backend = backend
+        self.selector = selector
+        self.extractor = extractor or LexicalEntityExtractor()
+        self.config = config or NavigatorConfig()
+        self.counts: Counter = Counter()
+        self._entity_cache: dict[str, list[str]] = {}
+
+    def entities(self, instruction: str) -> list[str]:
+        cached = self._entity_cache.get(instruction)
+        if cached is None:
+            cached = self.extractor.extract(instruction)
+            self._entity_cache[instruction] = cached
+        return cached
+
+    def context(self, episode_id: str, step: int, instruction: str, observation: Observation,
+                history: Sequence[str]) -> DecisionContext:
+        return DecisionContext(episode_id, step, instruction, observation, list(history), self.entities(instruction))
+
+    def prompt(self, context: DecisionContext) -> str:
+        return build_navigation_prompt(context.instruction, context.option_texts, context.history,
+                                       in_context_example=self.config.in_context_example)
+
+    def decide(self, contexts: Sequence[DecisionContext]) -> list[Decision]:
+        if not contexts:
+            return []
+        selector = self.selector
+        outputs = self.backend.generate(
+            [self.prompt(c) for c in contexts], n=selector.samples, temperature=selector.temperature,
+            top_p=self.config.top_p if selector.temperature > 0 else 1.0,
+            max_new_tokens=self.config.max_new_tokens, stop=("\n",), seed=derive_seed(self.config.seed, "navigate"),
+        )
+        decisions: list[Optional[Decision]] = []
+        to_verify: list[tuple[int, DecisionContext, list[Candidate]]] = []
+        for index, (context, samples) in enumerate(zip(contexts, outputs)):
+            self.counts["decisions"] += 1
+            letters = context.observation.letters
+            candidates: dict[str, Candidate] = {}
+            for sample_index, text in enumerate(samples):
+                parsed = parse_cot(text, letters)
+                self.counts["samples"] += 1
+                if parsed.source == "view_match":
+                    self.counts["samples_action_from_view_match"] += 1
+                if not parsed.valid:
+                    self.counts["samples_unparsable"] += 1
+                    continue
+                if parsed.action in candidates:
+                    candidates[parsed.action].votes += 1
+                else:
+                    candidates[parsed.action] = Candidate(parsed.action, text.strip(), parsed.prediction,
+                                                          first_sample=sample_index)
+            ordered = list(candidates.values())
+            if not ordered:
+                self.counts["fallback_decisions"] += 1
+                decisions.append(Decision(forward_fallback(context.observation), [], list(samples), fallback=True))
+            elif len(ordered) == 1:
+                if selector.samples > 1:
+                    self.counts["skipped_verification"] += 1
+                decisions.append(Decision(ordered[0].letter, ordered, list(samples), skipped=selector.samples > 1))
+            else:
+                decisions.append(None)
+                to_verify.append((index, context, ordered))
+        if to_verify:
+            chosen = selector.choose(self.backend, [(c, k) for _, c, k in to_verify], self.config.seed)
+            for (index, context, candidates), pick in zip(to_verify, chosen):
+                self.counts["verified_decisions"] += 1
+                if pick != 0:
+                    self.counts["changed_from_first_sample"] += 1
+                decisions[index] = Decision(candidates[pick].letter, candidates, list(outputs[index]), verified=True)
+        return [d for d in decisions if d is not None]

@@ -1,0 +1,204 @@
+"""Batched, resumable evaluation of a navigator over many episodes.
+
+Episodes advance in lock step: at every phase all prompts of all active episodes go to
+the backend in one call. Each finished episode is appended to ``results.jsonl`` at
+once (flushed and fsynced), so a killed run resumes without losing or repeating an
+episode; a torn last line is ignored. At the end ``submission.json`` (leaderboard
+format) and ``metrics.json`` (metrics with 95% intervals, counts, cost) are written
+atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+from dvvln.agent.navigator import Navigator
+from dvvln.env.datasets import Episode
+from dvvln.env.graph import GraphStore
+from dvvln.env.nav_env import NavEnv
+from dvvln.env.objects import BBoxIndex
+from dvvln.env.observations import ObservationBuilder
+from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
+
+RESULTS = "results.jsonl"
+SUBMISSION = "submission.json"
+METRICS = "metrics.json"
+
+
+def read_results(path: Path) -> dict[str, dict]:
+    """Finished episodes from a results file; a torn (unparsable) last line is dropped."""
+    done: dict[str, dict] = {}
+    if not path.is_file():
+        return done
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            if number == len(lines):
+                break  # killed mid-write
+            raise ValueError(f"{path}: line {number} is not valid JSON") from None
+        done.setdefault(record["episode_id"], record)
+    return done
+
+
+def _repair_tail(path: Path) -> None:
+    """Cut a torn last line so appended records start on a fresh line."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        cut = data.rfind(b"\n") + 1
+        with open(path, "r+b") as handle:
+            handle.truncate(cut)
+
+
+@dataclass
+class RunSummary:
+    metrics: dict
+    new_episodes: int
+    resumed_episodes: int
+
+
+class EvalRunner:
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        graphs: GraphStore,
+        observer: ObservationBuilder,
+        navigator: Navigator,
+        out_dir: Path | str,
+        bbox: Optional[BBoxIndex] = None,
+        batch_episodes: Optional[int] = None,
+        config: Optional[dict] = None,
+        on_episode: Optional[Callable[[dict], None]] = None,
+    ):
+        self.episodes = list(episodes)
+        self.graphs = graphs
+        self.observer = observer
+        self.navigator = navigator
+        self.out_dir = Path(out_dir)
+        self.bbox = bbox
+        self.batch_episodes = batch_episodes
+        self.config = dict(config or {})
+        self.on_episode = on_episode
+        self.counts: Counter = Counter()
+        self.seconds = 0.0
+
+    @property
+    def results_path(self) -> Path:
+        return self.out_dir / RESULTS
+
+    def pending(self) -> list[Episode]:
+        done = read_results(self.results_path)
+        return [e for e in self.episodes if e.episode_id not in done]
+
+    def run_episodes(self, episodes: Sequence[Episode]) -> int:
+        """Run episodes to completion, appending each finished one; returns the count."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        _repair_tail(self.results_path)
+        size = self.batch_episodes or max(1, len(episodes))
+        finished = 0
+        with open(self.results_path, "a", encoding="utf-8") as sink:
+            for start in range(0, len(episodes), size):
+                finished += self._run_group(episodes[start:start + size], sink)
+        return finished
+
+    def _run_group(self, group: Sequence[Episode], sink) -> int:
+        env = NavEnv(group, self.graphs, self.observer)
+        traces: list[list[dict]] = [[] for _ in group]
+        written = set()
+        finished = 0
+        begin = time.perf_counter()
+        while True:
+            active = env.active
+            for i, state in enumerate(env.states):
+                if state.done and i not in written:
+                    self._write(sink, state, traces[i])
+                    written.add(i)
+                    finished += 1
+            if not active:
+                break
+            contexts = [
+                self.navigator.context(env.states[i].episode.episode_id, env.states[i].moves,
+                                       env.states[i].episode.instruction, env.observe(i), env.states[i].history)
+                for i in active
+            ]
+            decisions = self.navigator.decide(contexts)
+            for i, context, decision in zip(active, contexts, decisions):
+                traces[i].append(decision.trace(context))
+            env.step({i: d.letter for i, d in zip(active, decisions)})
+        self.seconds += time.perf_counter() - begin
+        return finished
+
+    def _write(self, sink, state, trace: list[dict]) -> None:
+        record = {
+            "episode_id": state.episode.episode_id,
+            "scan": state.episode.scan,
+            "instruction": state.episode.instruction,
+            "trajectory": state.trajectory,
+            "ended_by": state.ended_by,
+            "decisions": len(trace),
+            "steps": trace,
+        }
+        sink.write(json.dumps(record) + "\n")
+        sink.flush()
+        os.fsync(sink.fileno())
+        self.counts["episodes"] += 1
+        self.counts[f"ended_by_{state.ended_by}"] += 1
+        if self.on_episode is not None:
+            self.on_episode(record)
+
+    def finalize(self) -> dict:
+        """Write submission.json and metrics.json from everything in results.jsonl."""
+        done = read_results(self.results_path)
+        missing = [e.episode_id for e in self.episodes if e.episode_id not in done]
+        if missing:
+            raise RuntimeError(f"{len(missing)} episodes have no result yet, e.g. {missing[:3]}")
+        trajectories = {e.episode_id: done[e.episode_id]["trajectory"] for e in self.episodes}
+        write_submission(self.out_dir / SUBMISSION, trajectories)
+        _, metrics = score_predictions(trajectories, self.episodes, self.graphs, self.bbox)
+        decisions = sum(done[e.episode_id]["decisions"] for e in self.episodes)
+        flags = Counter()
+        for e in self.episodes:
+            for step in done[e.episode_id]["steps"]:
+                flags["verified"] += step["verified"]
+                flags["skipped_verification"] += step["skipped"]
+                flags["fallback"] += step["fallback"]
+        usage = self.navigator.backend.usage.as_dict()
+        metrics.update({
+            "decisions": decisions,
+            "decision_flags": dict(flags),
+            "ended_by": dict(Counter(done[e.episode_id]["ended_by"] for e in self.episodes)),
+            "navigator_counts": dict(self.navigator.counts),
+            "observation_counts": dict(self.observer.counts),
+            "backend": getattr(self.navigator.backend, "name", type(self.navigator.backend).__name__),
+            "usage_this_process": usage,
+            "wall_seconds_this_process": round(self.seconds, 3),
+            "config": self.config,
+        })
+        new_decisions = self.navigator.counts.get("decisions", 0)
+        if new_decisions:
+            metrics["cost_per_decision"] = {
+                "backend_calls": round(usage["calls"] / new_decisions, 4),
+                "prompt_tokens": round(usage["prompt_tokens"] / new_decisions, 2),
+                "generated_tokens": round(usage["generated_tokens"] / new_decisions, 2),
+                "scored_tokens": round(usage["scored_tokens"] / new_decisions, 2),
+                "wall_seconds": round(self.seconds / new_decisions, 5),
+            }
+        atomic_write_json(self.out_dir / METRICS, metrics)
+        return metrics
+
+    def run(self) -> RunSummary:
+        pending = self.pending()
+        resumed = len(self.episodes) - len(pending)
+        new = self.run_episodes(pending)
+        return RunSummary(self.finalize(), new, resumed)

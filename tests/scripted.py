@@ -1,0 +1,63 @@
+"""A rule-driven backend for agent tests: answers are functions of the prompt."""
+
+from __future__ import annotations
+
+import math
+import re
+
+from dvvln.llm.base import TokenUsage
+
+
+def prompt_kind(prompt: str) -> str:
+    if prompt.rstrip().endswith("Masked entity:"):
+        return "mev"
+    if prompt.rstrip().endswith("Answer:"):
+        return "tfv"
+    return "nav"
+
+
+def candidate_letter(prompt: str) -> str:
+    """The candidate under verification (TFV: from its CoT; MEV: from the action taken)."""
+    match = re.search(r"Candidate: .*Action: ([A-Z]+)", prompt) or re.search(r"Action taken: ([A-Z]+)\.", prompt)
+    return match.group(1)
+
+
+class RuleBackend:
+    """nav(prompt) -> list of K texts; tfv/mev(letter, sample_index) -> text; logp(kind, letter, text) -> float."""
+
+    name = "rules"
+
+    def __init__(self, nav, tfv=None, mev=None, logp=None):
+        self.nav, self.tfv, self.mev, self.logp = nav, tfv, mev, logp
+        self.usage = TokenUsage()
+        self.calls: list[tuple[str, int]] = []
+
+    def generate(self, prompts, n=1, temperature=0.0, top_p=1.0, max_new_tokens=64, stop=(), seed=0):
+        self.usage.calls += 1
+        self.usage.prompts += len(prompts)
+        kinds = {prompt_kind(p) for p in prompts}
+        self.calls.append(("generate:" + ",".join(sorted(kinds)), len(prompts)))
+        out = []
+        for prompt in prompts:
+            kind = prompt_kind(prompt)
+            if kind == "nav":
+                texts = self.nav(prompt)
+                out.append([texts[i % len(texts)] for i in range(n)])
+            else:
+                rule = self.tfv if kind == "tfv" else self.mev
+                out.append([rule(candidate_letter(prompt), i, prompt) for i in range(n)])
+            self.usage.generated_tokens += n
+        return out
+
+    def score(self, prompts, continuations):
+        self.usage.calls += 1
+        self.calls.append(("score", len(prompts)))
+        return [self.logp(prompt_kind(p), candidate_letter(p), c) for p, c in zip(prompts, continuations)]
+
+
+def cot(letter: str, landmark: str = "door") -> str:
+    return f" Prediction: {landmark}. View match: {letter} supports the prediction. Action: {letter}."
+
+
+def log(p: float) -> float:
+    return math.log(p)

@@ -1,0 +1,165 @@
+import pytest
+
+from dvvln.agent.entities import LexicalEntityExtractor, salient_entities
+from dvvln.agent.navigator import Navigator, NavigatorConfig, forward_fallback
+from dvvln.agent.parser import parse_cot, parse_true_false
+from dvvln.agent.selectors import AdaptiveDualSelector, best_index, make_selector
+from dvvln.agent.verification import Candidate
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from tests.scripted import RuleBackend, cot, log
+
+LETTERS = ["A", "B", "C", "D"]
+
+
+@pytest.mark.parametrize(
+    "text, action, source",
+    [
+        (" Prediction: sofa. View match: B supports the prediction. Action: B.", "B", "action"),
+        ("prediction: sofa view match: c action: (c)", "C", "action"),
+        ("Prediction: hall. View match: B supports. Action: stop.", "A", "action"),
+        ("Prediction: hall. View match: D supports the prediction.", "D", "view_match"),
+        ("Prediction: hall. View match: D supports. Action: Z.", "D", "view_match"),
+        ("Prediction: hall. View match: Q. Action: Z.", None, "unparsable"),
+        ("Action: go forward", None, "unparsable"),
+        ("", None, "unparsable"),
+        ("I think we should go to the kitchen", None, "unparsable"),
+        ("Action:B", "B", "action"),
+    ],
+)
+def test_parser_tolerates_small_deviations(text, action, source):
+    parsed = parse_cot(text, LETTERS)
+    assert parsed.action == action and parsed.source == source
+
+
+def test_parser_reads_prediction():
+    assert parse_cot(" Prediction: the red chair. View match: B supports. Action: B.", LETTERS).prediction == "the red chair"
+
+
+@pytest.mark.parametrize("text, verdict", [(" True", True), ("false.", False), (" yes", True), ("maybe", None), ("", None)])
+def test_true_false_parser(text, verdict):
+    assert parse_true_false(text) is verdict
+
+
+def test_lexical_entities_and_window():
+    entities = LexicalEntityExtractor().extract("Walk past the sofa, turn left at the blue painting and stop by the bathroom door.")
+    assert entities == ["sofa", "blue painting", "bathroom door"]
+    assert salient_entities(entities, 0, 2) == ["sofa", "blue painting"]
+    assert salient_entities(entities, 5, 2) == ["blue painting", "bathroom door"]
+    assert salient_entities(entities, 1, 9) == entities
+
+
+def _contexts(line_world, navigator, instruction="Walk past the sofa and stop at the door."):
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    obs = ObservationBuilder(NavGPTCaptions(line_world)).observe(graph, "B", 0.0)  # options A stop, B C D moves
+    return [navigator.context("ep", 0, instruction, obs, [])]
+
+
+def test_all_agree_skips_verification(line_world):
+    backend = RuleBackend(nav=lambda p: [cot("C")], tfv=lambda *a: pytest.fail("TFV must not run"))
+    navigator = Navigator(backend, make_selector("dual", K=4, P=4, R=2))
+    (decision,) = navigator.decide(_contexts(line_world, navigator))
+    assert decision.letter == "C" and decision.skipped and not decision.verified
+    assert decision.candidates[0].votes == 4
+    assert navigator.counts["skipped_verification"] == 1
+    assert backend.usage.calls == 1
+
+
+def _dual(line_world, nav, tfv, mev, selector="dual"):
+    backend = RuleBackend(nav=nav, tfv=tfv, mev=mev)
+    navigator = Navigator(backend, make_selector(selector, K=4, P=4, R=2))
+    (decision,) = navigator.decide(_contexts(line_world, navigator))
+    return decision, backend
+
+
+TFV = {"B": "TTFF", "C": "TFFF", "D": "TTFF"}
+
+
+def test_tie_goes_to_higher_tfv_then_earliest(line_world):
+    # S: B = 2 + 1 = 3, C = 1 + 2 = 3, D = 2 + 1 = 3: C loses on TFV, B beats D as the earlier candidate
+    mev_hits = {"B": 1, "C": 2, "D": 1}
+    decision, backend = _dual(
+        line_world,
+        nav=lambda p: [cot("B"), cot("C"), cot("C"), cot("D")],
+        tfv=lambda letter, i, p: " True" if TFV[letter][i] == "T" else " False",
+        mev=lambda letter, i, p: " sofa" if i < mev_hits[letter] and "[MASK] and" in p else " lamp",
+    )
+    assert [c.letter for c in decision.candidates] == ["B", "C", "D"]
+    assert [c.score for c in decision.candidates] == [3, 3, 3]
+    assert decision.letter == "B"
+    assert decision.candidates[0].tfv_pattern == "TTFF"
+    assert decision.candidates[1].mev_pattern == "TTFF|FFFF"
+    # one call for navigation, one for all TFV prompts, one for all MEV prompts
+    assert [kind for kind, _ in backend.calls] == ["generate:nav", "generate:tfv", "generate:mev"]
+
+
+def test_higher_score_wins_over_votes(line_world):
+    decision, _ = _dual(
+        line_world,
+        nav=lambda p: [cot("B"), cot("B"), cot("B"), cot("D")],
+        tfv=lambda letter, i, p: " True" if letter == "D" else " False",
+        mev=lambda letter, i, p: " lamp",
+    )
+    assert decision.letter == "D" and decision.verified
+    vote, _ = _dual(line_world, nav=lambda p: [cot("B"), cot("B"), cot("B"), cot("D")], tfv=None, mev=None, selector="vote")
+    assert vote.letter == "B"
+
+
+def test_vote_ties_go_to_earliest(line_world):
+    decision, _ = _dual(line_world, nav=lambda p: [cot("D"), cot("B"), cot("B"), cot("D")], tfv=None, mev=None, selector="vote")
+    assert decision.letter == "D"
+
+
+def test_unparsable_samples_fall_back_deterministically(line_world):
+    backend = RuleBackend(nav=lambda p: ["no idea", "Action: go"])
+    navigator = Navigator(backend, make_selector("dual", K=4))
+    contexts = _contexts(line_world, navigator)
+    (decision,) = navigator.decide(contexts)
+    assert decision.fallback and decision.letter == forward_fallback(contexts[0].observation) == "B"  # straight ahead
+    assert navigator.counts["fallback_decisions"] == 1 and navigator.counts["samples_unparsable"] == 4
+
+
+def test_expected_mode_uses_one_scored_pass(line_world):
+    p_true = {"B": 0.2, "C": 0.9}
+
+    def logp(kind, letter, continuation):
+        if kind == "tfv":
+            return log(p_true[letter]) if continuation == " True" else log(1 - p_true[letter])
+        return log(0.1)
+
+    backend = RuleBackend(nav=lambda p: [cot("B"), cot("C")], logp=logp)
+    navigator = Navigator(backend, make_selector("dual-ev", K=4, P=4, R=2))
+    (decision,) = navigator.decide(_contexts(line_world, navigator))
+    assert decision.letter == "C"
+    assert decision.candidates[1].tfv_score == pytest.approx(4 * 0.9)
+    assert decision.candidates[0].mev_score == pytest.approx(2 * 4 * 0.1)
+    assert all(kind in ("generate:nav", "score") for kind, _ in backend.calls)
+
+
+def test_adaptive_budget_stops_when_settled(line_world):
+    backend = RuleBackend(
+        nav=lambda p: [cot("B"), cot("C")],
+        tfv=lambda letter, i, p: " True" if letter == "C" else " False",
+        mev=lambda letter, i, p: " sofa" if letter == "C" else " lamp",
+    )
+    selector = make_selector("dual-adaptive", K=4, P=6, R=1)
+    assert isinstance(selector, AdaptiveDualSelector)
+    navigator = Navigator(backend, selector)
+    (decision,) = navigator.decide(_contexts(line_world, navigator))
+    assert decision.letter == "C"
+    # after round r, C leads by 2r; B could still gain 2 * (6 - r): settled once 2r > 12 - 2r, i.e. r = 4
+    assert selector.rounds_used == [4]
+    assert decision.candidates[1].tfv_pattern == "TTTT"
+
+
+def test_best_index_rule():
+    a, b, c = Candidate("B", "", None), Candidate("C", "", None), Candidate("D", "", None)
+    a.tfv_score, a.mev_score = 1, 3
+    b.tfv_score, b.mev_score = 3, 1
+    c.tfv_score, c.mev_score = 3, 1
+    assert best_index([a, b, c]) == 1
+
+
+def test_unknown_selector():
+    with pytest.raises(ValueError, match="unknown selector"):
+        make_selector("best")

@@ -1,0 +1,77 @@
+import json
+
+import pytest
+
+from dvvln.agent.navigator import Navigator, NavigatorConfig
+from dvvln.agent.selectors import make_selector
+from dvvln.env.datasets import load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.eval.runner import EvalRunner, read_results
+from dvvln.llm.base import prompt_seed
+from tests.scripted import RuleBackend, cot
+
+
+def _seeded_nav(prompt):
+    """Samples depend only on the prompt (the backend contract): pick among the listed letters."""
+    letters = [part.split(".")[0].strip() for part in prompt.split("Observation: [")[-1].split("]")[0].split(", ")]
+    r = prompt_seed(0, prompt)
+    return [cot(letters[(r >> (4 * i)) % len(letters)]) for i in range(4)]
+
+
+def _runner(root, out, backend=None, on_episode=None, batch=None):
+    graphs = GraphStore(root / "matterport" / "connectivity")
+    episodes = load_episodes(root, "r2r", "val_seen")
+    backend = backend or RuleBackend(nav=_seeded_nav, tfv=lambda l, i, p: " True" if (prompt_seed(i, p) % 3) else " False",
+                                     mev=lambda l, i, p: " sofa")
+    navigator = Navigator(backend, make_selector("dual", K=4, P=2, R=1), config=NavigatorConfig(seed=5))
+    return EvalRunner(episodes, graphs, ObservationBuilder(NavGPTCaptions(root)), navigator, out,
+                      on_episode=on_episode, batch_episodes=batch)
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_after_kill_gives_the_same_files(line_world, tmp_path):
+    reference = _runner(line_world, tmp_path / "ref").run()
+    assert reference.new_episodes == 6 and reference.resumed_episodes == 0
+
+    seen = []
+
+    def kill_after_two(record):
+        seen.append(record["episode_id"])
+        if len(seen) == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        _runner(line_world, tmp_path / "run", on_episode=kill_after_two).run()
+    assert len(read_results(tmp_path / "run" / "results.jsonl")) == 2
+    # a torn last line, as if the process died mid-write
+    with open(tmp_path / "run" / "results.jsonl", "a") as handle:
+        handle.write('{"episode_id": "8_1", "traj')
+    resumed = _runner(line_world, tmp_path / "run", batch=2).run()
+    assert resumed.resumed_episodes == 2 and resumed.new_episodes == 4
+    for name in ("submission.json",):
+        assert (tmp_path / "run" / name).read_text() == (tmp_path / "ref" / name).read_text()
+    lines = (tmp_path / "run" / "results.jsonl").read_text().splitlines()
+    ids = [json.loads(line)["episode_id"] for line in lines]
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == 6  # nothing lost, nothing repeated
+    ref_metrics = json.loads((tmp_path / "ref" / "metrics.json").read_text())
+    run_metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("SR", "SPL", "NE", "nDTW", "episodes", "decisions"):
+        assert run_metrics[key] == ref_metrics[key]
+
+
+def test_traces_and_metrics(line_world, tmp_path):
+    summary = _runner(line_world, tmp_path / "out").run()
+    metrics = summary.metrics
+    assert metrics["episodes"] == 6 and "CI" in metrics and metrics["decisions"] > 0
+    assert metrics["cost_per_decision"]["backend_calls"] > 0
+    record = next(iter(read_results(tmp_path / "out" / "results.jsonl").values()))
+    step = record["steps"][0]
+    assert set(step) >= {"options", "samples", "candidates", "choice", "verified", "skipped"}
+    if step["verified"]:
+        assert all(len(c["tfv"]) == 2 for c in step["candidates"])
+    submission = json.loads((tmp_path / "out" / "submission.json").read_text())
+    assert [s["instr_id"] for s in submission] == ["7_0", "7_1", "7_2", "8_0", "8_1", "8_2"]
