@@ -8,22 +8,13 @@ from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
 from dvvln.eval.runner import EvalRunner, read_results
-from dvvln.llm.base import prompt_seed
-from tests.scripted import RuleBackend, cot
-
-
-def _seeded_nav(prompt):
-    """Samples depend only on the prompt (the backend contract): pick among the listed letters."""
-    letters = [part.split(".")[0].strip() for part in prompt.split("Observation: [")[-1].split("]")[0].split(", ")]
-    r = prompt_seed(0, prompt)
-    return [cot(letters[(r >> (4 * i)) % len(letters)]) for i in range(4)]
+from tests.runner_helpers import rule_backend
 
 
 def _runner(root, out, backend=None, on_episode=None, batch=None):
     graphs = GraphStore(root / "matterport" / "connectivity")
     episodes = load_episodes(root, "r2r", "val_seen")
-    backend = backend or RuleBackend(nav=_seeded_nav, tfv=lambda l, i, p: " True" if (prompt_seed(i, p) % 3) else " False",
-                                     mev=lambda l, i, p: " sofa")
+    backend = backend or rule_backend()
     navigator = Navigator(backend, make_selector("dual", K=4, P=2, R=1), config=NavigatorConfig(seed=5))
     return EvalRunner(episodes, graphs, ObservationBuilder(NavGPTCaptions(root)), navigator, out,
                       on_episode=on_episode, batch_episodes=batch)

@@ -18,6 +18,7 @@ app = typer.Typer(
 # Each module defines ``register(app)``. Add a module here to expose its commands.
 COMMAND_MODULES = [
     "dvvln.cli.nav",
+    "dvvln.cli.evaluate",
 ]
 
 

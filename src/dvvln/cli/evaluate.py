@@ -1,0 +1,219 @@
+"""`dvvln eval`, `ablate`, `sweep`, `report` and `demo`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from dvvln.cli.common import DataOption, data_root_or_exit
+
+SelectorOpt = typer.Option("dual", "--selector", help="greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive.")
+AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world, r2r), a path, or none.")
+ModelOpt = typer.Option(None, "--model", help="Model directory or GGUF file (default: the embedded SmolLM2-135M); the model name for --backend openai.")
+BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers), openai (any OpenAI-compatible server) or vllm.")
+BaseUrlOpt = typer.Option(None, "--base-url", help="Server URL for --backend openai, e.g. http://127.0.0.1:8000/v1.")
+OutOpt = typer.Option(..., "--out", help="Output directory (results.jsonl, submission.json, metrics.json); runs resume here.")
+DatasetOpt = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie.")
+SplitOpt = typer.Option("val_seen", "--split", help="Split name (train, val_seen, val_unseen, ...).")
+AnnotationsOpt = typer.Option(None, "--annotations", help="Annotation file overriding the split file.")
+LimitOpt = typer.Option(None, "--limit", help="Only the first N episodes.")
+KOpt = typer.Option(4, "--K", help="Candidates sampled per step.")
+POpt = typer.Option(4, "--P", help="Verification samples per candidate (and per masked entity).")
+ROpt = typer.Option(2, "--R", help="Instruction entities masked per step (MEV).")
+SeedOpt = typer.Option(0, "--seed", help="Seed of every sampled draw.")
+TempOpt = typer.Option(0.7, "--temperature", help="Sampling temperature of the K candidates.")
+VTempOpt = typer.Option(1.0, "--verify-temperature", help="Temperature of verification samples (1.0 samples the model's own probability).")
+CaptionsOpt = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized, navgpt, navcot.")
+BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in lock step (default: all).")
+EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
+ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
+ExampleOpt = typer.Option(True, "--example/--no-example", help="Include the in-context example in navigation prompts.")
+
+
+def _settings(**kw):
+    from dvvln.eval.setup import EvalSettings
+
+    return EvalSettings(**kw)
+
+
+def _load(data, settings):
+    from dvvln.env.errors import DataFormatError
+    from dvvln.eval.setup import load_eval_data
+
+    root = data_root_or_exit(data)
+    try:
+        return load_eval_data(root, settings)
+    except (FileNotFoundError, DataFormatError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+
+
+def _backend(backend, model, adapter, base_url, threads):
+    from dvvln.eval.setup import make_backend
+
+    try:
+        return make_backend(backend, model=model, adapter=adapter, base_url=base_url, threads=threads)
+    except (FileNotFoundError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+
+
+def _print_rows(rows, title):
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for column in ("mode", "episodes", "SR", "SPL", "NE", "OSR", "nDTW", "s/decision", "wall vs greedy"):
+        table.add_column(column, justify="right")
+    for r in rows:
+        ci = r.get("SR_CI")
+        sr = f"{r['SR']:.1f}" + (f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "")
+        cost = r.get("cost_per_decision") or {}
+        rel = (r.get("relative_cost") or {}).get("wall_seconds")
+        table.add_row(r["mode"], str(r["episodes"]), sr, f"{r['SPL']:.1f}", f"{r['NE']:.2f}", f"{r['OSR']:.1f}",
+                      f"{r['nDTW']:.1f}", f"{cost.get('wall_seconds', 0):.3f}",
+                      f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-"))
+    Console().print(table)
+
+
+def eval_command(
+    data: Optional[Path] = DataOption, annotations: Optional[Path] = AnnotationsOpt, dataset: str = DatasetOpt,
+    split: str = SplitOpt, selector: str = SelectorOpt, adapter: str = AdapterOpt, out: Path = OutOpt,
+    limit: Optional[int] = LimitOpt, K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt,
+    model: Optional[str] = ModelOpt, backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt,
+    temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt,
+    batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
+    example: bool = ExampleOpt,
+    ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
+    workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
+) -> None:
+    """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json and per-step traces."""
+    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
+                         captions=captions, selector=selector, K=K, P=P, R=R, temperature=temperature,
+                         verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
+                         entities=entities, in_context_example=example)
+    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    eval_data = _load(data, settings)
+    if ray is not None:
+        from dvvln.eval.distributed import run_sharded
+
+        metrics = run_sharded(eval_data, settings, out, backend=backend, model=model, adapter=adapter,
+                              base_url=base_url, address=ray, workers=workers, threads=threads)
+    else:
+        from dvvln.eval.experiments import run_one
+
+        llm = _backend(backend, model, adapter, base_url, threads)
+        metrics = run_one(llm, eval_data, settings, out)
+    typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI") if k in metrics}))
+    typer.echo(f"wrote {out / 'submission.json'} and {out / 'metrics.json'}")
+
+
+def ablate_command(
+    data: Optional[Path] = DataOption, annotations: Optional[Path] = AnnotationsOpt, dataset: str = DatasetOpt,
+    split: str = SplitOpt, adapter: str = AdapterOpt, out: Path = OutOpt, limit: Optional[int] = LimitOpt,
+    K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt,
+    backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt,
+    verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, batch_episodes: Optional[int] = BatchOpt,
+    entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
+    modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
+) -> None:
+    """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
+    from dvvln.eval.experiments import ablate
+
+    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
+                         captions=captions, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
+                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
+    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    eval_data = _load(data, settings)
+    llm = _backend(backend, model, adapter, base_url, threads)
+    rows = ablate(llm, eval_data, settings, out, modes=[m.strip() for m in modes.split(",") if m.strip()],
+                  progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} ({m['episodes']} episodes)"))
+    _print_rows(rows, f"{dataset} {split}: {len(eval_data.episodes)} episodes, K={K} P={P} R={R} seed={seed}")
+    typer.echo(f"wrote {out / 'ablation.json'} and {out / 'ablation.md'}")
+
+
+def sweep_command(
+    data: Optional[Path] = DataOption, annotations: Optional[Path] = AnnotationsOpt, dataset: str = DatasetOpt,
+    split: str = SplitOpt, adapter: str = AdapterOpt, out: Path = OutOpt, limit: Optional[int] = LimitOpt,
+    R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt, backend: str = BackendOpt,
+    base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt, verify_temperature: float = VTempOpt,
+    captions: str = CaptionsOpt, batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt,
+    threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
+    selector: str = typer.Option("dual", "--selector", help="Selector whose sensitivity is swept."),
+    ks: str = typer.Option("1,2,4,6,8", "--Ks", help="K values (at P=4)."),
+    ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4)."),
+) -> None:
+    """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots."""
+    from dvvln.eval.experiments import sweep
+
+    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
+                         captions=captions, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
+                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
+    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    eval_data = _load(data, settings)
+    llm = _backend(backend, model, adapter, base_url, threads)
+    result = sweep(llm, eval_data, settings, out, ks=[int(k) for k in ks.split(",")], ps=[int(p) for p in ps.split(",")],
+                   selector=selector, progress=lambda name, m: typer.echo(f"{name}: SR {m['SR']:.1f} SPL {m['SPL']:.1f}"))
+    for axis in ("K", "P"):
+        typer.echo(f"{axis}: " + ", ".join(f"{p[axis]}->{p['SR']:.1f}" for p in result[axis]))
+    typer.echo(f"wrote {out / 'sweep.json'}, {out / 'sweep_K.png'}, {out / 'sweep_P.png'}")
+
+
+def report_command(
+    run: Path = typer.Argument(..., help="A run directory, or an ablate/sweep output directory."),
+    out: Optional[Path] = typer.Option(None, "--out", help="HTML file (default: RUN/report.html)."),
+    max_episodes: int = typer.Option(200, "--max-episodes", help="Episodes per run in the trace viewer."),
+    title: str = typer.Option("DV-VLN report", "--title", help="Page title."),
+) -> None:
+    """Write a static HTML report: metrics with intervals, plots, cost per decision, trace viewer."""
+    from dvvln.eval.report import build_report
+
+    try:
+        path = build_report(run, out, max_episodes=max_episodes, title=title)
+    except FileNotFoundError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+    typer.echo(f"wrote {path}")
+
+
+def demo_command(
+    out: Path = typer.Option(Path("dvvln-demo"), "--out", help="Where the world, runs and report go."),
+    episodes: int = typer.Option(8, "--episodes", help="val_unseen episodes in the ablation."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the world and of every sampled draw."),
+    modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev", "--modes", help="Selectors to compare."),
+    adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world)."),
+    threads: Optional[int] = ThreadsOpt,
+) -> None:
+    """The main job on the embedded default: build a small synthetic world, load the embedded SmolLM2 with
+    the shipped adapter, run the ablation on a val_unseen slice and print the table."""
+    from dvvln.eval.experiments import ablate
+    from dvvln.eval.report import build_report
+    from dvvln.world import WorldConfig, build_world
+
+    begin = time.perf_counter()
+    world = out / "world"
+    if not (world / "manifest.json").is_file():
+        typer.echo(f"building a synthetic world (seed {seed}) in {world} ...")
+        build_world(world, seed, WorldConfig.demo() if hasattr(WorldConfig, "demo") else WorldConfig.tiny())
+    settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=2, seed=seed)
+    settings.extra = {"adapter": adapter, "model": "embedded", "backend": "hf"}
+    eval_data = _load(world, settings)
+    typer.echo(f"loading the embedded model with adapter {adapter!r} ...")
+    llm = _backend("hf", None, adapter, None, threads)
+    rows = ablate(llm, eval_data, settings, out / "ablation", modes=[m.strip() for m in modes.split(",") if m.strip()],
+                  progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
+    _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, K=4 P=4 R=2, seed {seed}")
+    report = build_report(out / "ablation", title="dvvln demo")
+    typer.echo(f"report: {report}   ({time.perf_counter() - begin:.0f} s)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_command)
+    app.command("ablate")(ablate_command)
+    app.command("sweep")(sweep_command)
+    app.command("report")(report_command)
+    app.command("demo")(demo_command)

@@ -1,0 +1,144 @@
+"""Ablations and sensitivity sweeps: several runs on one split with one loaded backend."""
+
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+from dvvln.env.submission import atomic_write_json, atomic_write_text
+from dvvln.eval.runner import EvalRunner
+from dvvln.eval.setup import EvalData, EvalSettings, make_navigator
+from dvvln.llm.base import LLMBackend, TokenUsage
+
+PAPER_ABLATION = ("greedy", "vote", "tfv", "mev", "dual")
+EXTRA_MODES = ("dual-ev", "dual-adaptive")
+SWEEP_K = (1, 2, 4, 6, 8)
+SWEEP_P = (1, 2, 4, 6)
+TABLE_KEYS = ("SR", "SPL", "NE", "OSR", "nDTW")
+
+
+def run_one(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path, extractor=None) -> dict:
+    """One resumable run; the backend's usage is measured for this run alone."""
+    saved = backend.usage
+    backend.usage = TokenUsage()
+    try:
+        navigator = make_navigator(backend, settings, extractor)
+        runner = EvalRunner(data.episodes, data.graphs, data.observer, navigator, out_dir, bbox=data.bbox,
+                            batch_episodes=settings.batch_episodes, config=settings.as_dict())
+        return runner.run().metrics
+    finally:
+        saved.add(backend.usage)
+        backend.usage = saved
+
+
+def _row(name: str, metrics: dict, greedy: Optional[dict]) -> dict:
+    row = {"mode": name, "episodes": metrics["episodes"]}
+    for key in TABLE_KEYS:
+        row[key] = metrics[key]
+        row[f"{key}_CI"] = metrics.get("CI", {}).get(key)
+    cost = metrics.get("cost_per_decision")
+    row["cost_per_decision"] = cost
+    if cost and greedy and greedy.get("cost_per_decision"):
+        base = greedy["cost_per_decision"]
+        row["relative_cost"] = {
+            k: round(cost[k] / base[k], 3) if base.get(k) else None
+            for k in ("backend_calls", "prompt_tokens", "generated_tokens", "wall_seconds")
+        }
+    return row
+
+
+def ablate(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path,
+           modes: Sequence[str] = PAPER_ABLATION + EXTRA_MODES, extractor=None,
+           progress: Optional[Callable[[str, dict], None]] = None) -> list[dict]:
+    out_dir = Path(out_dir)
+    rows, results = [], {}
+    for mode in modes:
+        run_settings = copy.deepcopy(settings)
+        run_settings.selector = mode
+        metrics = run_one(backend, data, run_settings, out_dir / mode, extractor)
+        results[mode] = metrics
+        rows.append(_row(mode, metrics, results.get("greedy")))
+        if progress:
+            progress(mode, metrics)
+    atomic_write_json(out_dir / "ablation.json", {"settings": settings.as_dict(), "rows": rows})
+    atomic_write_text(out_dir / "ablation.md", ablation_markdown(rows))
+    return rows
+
+
+def _fmt_ci(value, ci) -> str:
+    if ci is None:
+        return f"{value:.1f}"
+    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]"
+
+
+def ablation_markdown(rows: Sequence[dict]) -> str:
+    header = "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
+    header += "|---|---|---|---|---|---|---|---|---|---|---|\n"
+    lines = []
+    for r in rows:
+        cost = r.get("cost_per_decision") or {}
+        rel = (r.get("relative_cost") or {}).get("wall_seconds")
+        tokens = (cost.get("prompt_tokens", 0) + cost.get("generated_tokens", 0) + cost.get("scored_tokens", 0)) if cost else 0
+        lines.append(
+            f"| {r['mode']} | {r['episodes']} | " + " | ".join(_fmt_ci(r[k], r.get(f'{k}_CI')) for k in TABLE_KEYS)
+            + f" | {cost.get('backend_calls', 0):.2f} | {tokens:.0f} | {cost.get('wall_seconds', 0):.3f} | "
+            + (f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-")) + " |"
+        )
+    return header + "\n".join(lines) + "\n"
+
+
+def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path,
+          ks: Sequence[int] = SWEEP_K, ps: Sequence[int] = SWEEP_P, selector: str = "dual", extractor=None,
+          progress: Optional[Callable[[str, dict], None]] = None) -> dict:
+    """K in ks at the operating P, then P in ps at the operating K (paper, sensitivity)."""
+    out_dir = Path(out_dir)
+    result = {"selector": selector, "settings": settings.as_dict(), "K": [], "P": []}
+    for axis, values in (("K", ks), ("P", ps)):
+        for value in values:
+            run_settings = copy.deepcopy(settings)
+            run_settings.selector = selector
+            setattr(run_settings, axis, value)
+            begin = time.perf_counter()
+            metrics = run_one(backend, data, run_settings, out_dir / f"{axis}{value}", extractor)
+            point = {axis: value, "SR": metrics["SR"], "SPL": metrics["SPL"], "SR_CI": metrics.get("CI", {}).get("SR"),
+                     "seconds": round(time.perf_counter() - begin, 2), "cost_per_decision": metrics.get("cost_per_decision")}
+            result[axis].append(point)
+            if progress:
+                progress(f"{axis}={value}", metrics)
+    atomic_write_json(out_dir / "sweep.json", result)
+    plot_sweep(result, out_dir)
+    return result
+
+
+def plot_sweep(result: dict, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for axis, label in (("K", "candidates K"), ("P", "verification samples P")):
+        points = result.get(axis) or []
+        if not points:
+            continue
+        fig, ax = plt.subplots(figsize=(4.2, 3.0), dpi=120)
+        xs = [p[axis] for p in points]
+        for key, marker in (("SR", "o"), ("SPL", "s")):
+            ax.plot(xs, [p[key] for p in points], marker=marker, label=key)
+        lows = [p["SR_CI"][0] if p.get("SR_CI") else p["SR"] for p in points]
+        highs = [p["SR_CI"][1] if p.get("SR_CI") else p["SR"] for p in points]
+        ax.fill_between(xs, lows, highs, alpha=0.15, label="SR 95% CI")
+        ax.set_xlabel(label)
+        ax.set_ylabel("%")
+        ax.set_xticks(xs)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(f"{result.get('selector', 'dual')}: sensitivity to {axis}", fontsize=9)
+        fig.tight_layout()
+        path = Path(out_dir) / f"sweep_{axis}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths

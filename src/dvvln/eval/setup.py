@@ -1,0 +1,125 @@
+"""Wiring an evaluation from names: data, captions, backend, adapter, selector, extractor."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
+from dvvln.agent.navigator import Navigator, NavigatorConfig
+from dvvln.agent.selectors import make_selector
+from dvvln.env import data_root as layout
+from dvvln.env.datasets import Episode, load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.objects import BBoxIndex
+from dvvln.env.observations import NavGPTObjects, ObservationBuilder, caption_source
+from dvvln.llm.base import LLMBackend
+
+ADAPTERS_DIR = Path(__file__).resolve().parent.parent / "adapters"
+
+
+def shipped_adapters() -> list[str]:
+    if not ADAPTERS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in ADAPTERS_DIR.iterdir() if (p / "adapter_config.json").is_file() or (p / "dvvln_adapter.json").is_file())
+
+
+def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
+    """A shipped adapter name (``world``, ``r2r``), a path, or none (``none``/None)."""
+    if name_or_path is None or str(name_or_path).lower() in ("", "none"):
+        return None
+    candidate = Path(name_or_path).expanduser()
+    if candidate.is_dir():
+        return candidate
+    shipped = ADAPTERS_DIR / str(name_or_path)
+    if shipped.is_dir():
+        return shipped
+    raise FileNotFoundError(
+        f"adapter {name_or_path!r} is neither a directory nor a shipped adapter "
+        f"(shipped: {', '.join(shipped_adapters()) or 'none'})"
+    )
+
+
+@dataclass
+class EvalSettings:
+    dataset: str = "r2r"
+    split: str = "val_seen"
+    annotations: Optional[str] = None
+    limit: Optional[int] = None
+    captions: str = "navgpt-summarized"
+    selector: str = "dual"
+    K: int = 4
+    P: int = 4
+    R: int = 2
+    temperature: float = 0.7
+    verify_temperature: float = 1.0
+    top_p: float = 0.95
+    max_new_tokens: int = 40
+    in_context_example: bool = True
+    seed: int = 0
+    batch_episodes: Optional[int] = None
+    entities: str = "lexical"
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class EvalData:
+    root: Path
+    episodes: list[Episode]
+    graphs: GraphStore
+    observer: ObservationBuilder
+    bbox: Optional[BBoxIndex]
+
+
+def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
+    episodes = load_episodes(root, settings.dataset, settings.split, settings.annotations)
+    if settings.limit is not None:
+        episodes = episodes[: settings.limit]
+    graphs = GraphStore(layout.connectivity_dir(root))
+    observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root))
+    bbox = BBoxIndex(layout.bbox_dir(root)) if settings.dataset == "reverie" else None
+    return EvalData(root, episodes, graphs, observer, bbox)
+
+
+def make_extractor(name: str) -> EntityExtractor:
+    if name == "lexical":
+        return LexicalEntityExtractor()
+    if name == "spacy":
+        from dvvln.train.entities import SpacyEntityExtractor
+
+        return SpacyEntityExtractor()
+    raise ValueError(f"unknown entity extractor {name!r}: use lexical or spacy")
+
+
+def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
+    selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
+                             temperature=settings.temperature, verify_temperature=settings.verify_temperature)
+    config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
+                             in_context_example=settings.in_context_example, seed=settings.seed)
+    return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
+
+
+def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
+                 base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
+    """Backends by name: ``hf`` (local transformers, default the embedded SmolLM2),
+    ``vllm`` (in-process vLLM) and ``openai`` (any OpenAI-compatible server)."""
+    adapter_path = resolve_adapter(adapter)
+    if kind == "hf":
+        from dvvln.llm.hf import HFBackend
+
+        return HFBackend(model or "embedded", adapter=adapter_path, threads=threads, **options)
+    if kind == "openai":
+        from dvvln.llm.openai_compat import OpenAICompatBackend
+
+        if base_url is None:
+            raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
+        return OpenAICompatBackend(base_url=base_url, model=model or "default", **options)
+    if kind == "vllm":
+        from dvvln.llm.vllm_backend import VLLMBackend
+
+        return VLLMBackend(model or "embedded", adapter=adapter_path, **options)
+    raise ValueError(f"unknown backend {kind!r}: use hf, openai or vllm")

@@ -1,0 +1,74 @@
+"""`dvvln eval`, `ablate`, `sweep` and `report` end to end with a real (tiny, random) model."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from dvvln.cli import app
+from dvvln.eval.experiments import ablate, ablation_markdown
+from dvvln.eval.report import build_report
+from dvvln.eval.setup import EvalSettings, load_eval_data, resolve_adapter
+from dvvln.llm.tiny import build_tiny_llama
+from tests.runner_helpers import rule_backend
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+
+
+def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
+    out = tmp_path / "run"
+    args = ["eval", "--data", str(line_world), "--split", "val_seen", "--selector", "dual", "--model", str(tiny_model),
+            "--out", str(out), "--K", "2", "--P", "2", "--R", "1", "--limit", "1", "--seed", "3"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 1 and metrics["decisions"] >= 1
+    assert metrics["usage_this_process"]["calls"] >= 1
+    submission = json.loads((out / "submission.json").read_text())
+    assert [s["instr_id"] for s in submission] == ["7_0"]
+    # same seed, fresh directory: identical sampled texts and trajectories
+    again_args = [str(tmp_path / "again") if a == str(out) else a for a in args]
+    again = CliRunner().invoke(app, again_args)
+    assert again.exit_code == 0, again.output
+    assert (tmp_path / "again" / "submission.json").read_text() == (out / "submission.json").read_text()
+    assert (tmp_path / "again" / "results.jsonl").read_text() == (out / "results.jsonl").read_text()
+    samples = [s for line in (out / "results.jsonl").read_text().splitlines() for st in json.loads(line)["steps"] for s in st["samples"]]
+    assert len(set(samples)) > 1  # really sampled
+    other_args = [a if a != "3" else "4" for a in again_args]
+    other_args = [str(tmp_path / "other") if a == str(tmp_path / "again") else a for a in other_args]
+    assert CliRunner().invoke(app, other_args).exit_code == 0
+    assert (tmp_path / "other" / "results.jsonl").read_text() != (out / "results.jsonl").read_text()
+    # resuming a finished run does no new work and keeps the files
+    before = (out / "results.jsonl").read_text()
+    assert CliRunner().invoke(app, args).exit_code == 0
+    assert (out / "results.jsonl").read_text() == before
+
+
+def test_unknown_adapter_is_clear():
+    with pytest.raises(FileNotFoundError, match="neither a directory nor a shipped adapter"):
+        resolve_adapter("no-such-adapter")
+    assert resolve_adapter("none") is None
+
+
+def test_ablation_table_and_report(line_world, tmp_path):
+    settings = EvalSettings(split="val_seen", K=4, P=2, R=1)
+    data = load_eval_data(line_world, settings)
+    rows = ablate(rule_backend(), data, settings, tmp_path / "abl", modes=["greedy", "vote", "dual", "dual-ev"])
+    assert [r["mode"] for r in rows] == ["greedy", "vote", "dual", "dual-ev"]
+    assert rows[2]["relative_cost"]["backend_calls"] >= 1.0
+    table = ablation_markdown(rows)
+    assert table.count("\n") == 2 + 4 and "| dual |" in table
+    assert json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"][0]["mode"] == "greedy"
+    page = build_report(tmp_path / "abl").read_text()
+    assert "Trace viewer" in page and "data:image/png;base64" in page
+    for mode in ("greedy", "vote", "dual", "dual-ev"):
+        assert f"<th>{mode}</th>" in page
+    assert '"candidates"' in page  # the embedded traces
+
+
+def test_report_command_errors_clearly(tmp_path):
+    result = CliRunner().invoke(app, ["report", str(tmp_path)])
+    assert result.exit_code == 2 and "no run" in result.output
