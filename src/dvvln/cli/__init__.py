@@ -19,6 +19,10 @@ app = typer.Typer(
 COMMAND_MODULES = [
     "dvvln.cli.nav",
     "dvvln.cli.evaluate",
+    "dvvln.cli.world",
+    "dvvln.cli.model",
+    "dvvln.cli.train",
+    "dvvln.cli.serve",
 ]
 
 
