@@ -198,7 +198,7 @@ def demo_command(
     world = out / "world"
     if not (world / "manifest.json").is_file():
         typer.echo(f"building a synthetic world (seed {seed}) in {world} ...")
-        build_world(world, seed, WorldConfig.demo() if hasattr(WorldConfig, "demo") else WorldConfig.tiny())
+        build_world(world, seed, WorldConfig.tiny())
     settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=2, seed=seed)
     settings.extra = {"adapter": adapter, "model": "embedded", "backend": "hf"}
     eval_data = _load(world, settings)
