@@ -33,7 +33,7 @@ def main() -> None:
     from dvvln.env.data_root import resolve_data_root
 
     root = resolve_data_root(args.data)
-    settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=2)
+    settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=1)
     data = load_eval_data(root, settings)
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     rows = {}
@@ -46,7 +46,7 @@ def main() -> None:
             decisions = metrics["navigator_counts"].get("decisions", 0)
             rows[mode] = (seconds / max(decisions, 1), decisions, metrics["decision_flags"], metrics["SR"])
     base = rows.get("greedy", next(iter(rows.values())))[0]
-    print(f"backend {backend.name}; {len(data.episodes)} episodes of {args.dataset}/{args.split}; K=4 P=4 R=2")
+    print(f"backend {backend.name}; {len(data.episodes)} episodes of {args.dataset}/{args.split}; K=4 P=4 R=1")
     print(f"{'mode':<14} {'s/decision':>10} {'vs greedy':>9} {'decisions':>9} {'verified':>8} {'agreed':>7} {'SR':>6}")
     for mode, (per, decisions, flags, sr) in rows.items():
         print(f"{mode:<14} {per:>10.3f} {per / base:>8.2f}x {decisions:>9} {flags.get('verified', 0):>8} "

@@ -127,7 +127,7 @@ class AdaptiveDualSelector:
         return [best_index(candidates) for _, candidates in items]
 
 
-def make_selector(name: str, K: int = 4, P: int = 4, R: int = 2, temperature: float = 0.7,
+def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: float = 0.7,
                   verify_temperature: float = 1.0) -> Selector:
     if name == "greedy":
         return GreedySelector()

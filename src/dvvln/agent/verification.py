@@ -17,6 +17,7 @@ from dvvln.agent.parser import parse_entity_answer, parse_true_false
 from dvvln.agent.prompts import build_mev_prompt, build_tfv_prompt, mask_entity, normalize_entity
 from dvvln.env.observations import Observation
 from dvvln.llm.base import LLMBackend
+from dvvln.llm.choices import score_choices
 
 
 @dataclass
@@ -104,10 +105,10 @@ class TrueFalseVerifier:
             return
         prompts = [self.prompt(c, k) for c, k in items]
         if self.expected:
-            true_lp = backend.score(prompts, [" True"] * len(prompts))
-            false_lp = backend.score(prompts, [" False"] * len(prompts))
-            for (_, candidate), lt, lf in zip(items, true_lp, false_lp):
-                p_true = 1.0 / (1.0 + math.exp(lf - lt))
+            # p(True) normalised over {True, False}: one forward pass per prompt when
+            # both answers are single tokens (HFBackend), else two scored continuations
+            probabilities = score_choices(backend, prompts, [[" True", " False"]] * len(prompts))
+            for (_, candidate), (p_true, _) in zip(items, probabilities):
                 candidate.tfv_score = self.samples * p_true
                 candidate.tfv_pattern = f"p={p_true:.3f}"
             return

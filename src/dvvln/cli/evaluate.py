@@ -23,7 +23,7 @@ AnnotationsOpt = typer.Option(None, "--annotations", help="Annotation file overr
 LimitOpt = typer.Option(None, "--limit", help="Only the first N episodes.")
 KOpt = typer.Option(4, "--K", help="Candidates sampled per step.")
 POpt = typer.Option(4, "--P", help="Verification samples per candidate (and per masked entity).")
-ROpt = typer.Option(2, "--R", help="Instruction entities masked per step (MEV).")
+ROpt = typer.Option(1, "--R", help="Instruction entities masked per step (MEV); the paper's worked example uses one.")
 SeedOpt = typer.Option(0, "--seed", help="Seed of every sampled draw.")
 TempOpt = typer.Option(0.7, "--temperature", help="Sampling temperature of the K candidates.")
 VTempOpt = typer.Option(1.0, "--verify-temperature", help="Temperature of verification samples (1.0 samples the model's own probability).")
@@ -199,14 +199,14 @@ def demo_command(
     if not (world / "manifest.json").is_file():
         typer.echo(f"building a synthetic world (seed {seed}) in {world} ...")
         build_world(world, seed, WorldConfig.tiny())
-    settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=2, seed=seed)
+    settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=1, seed=seed)
     settings.extra = {"adapter": adapter, "model": "embedded", "backend": "hf"}
     eval_data = _load(world, settings)
     typer.echo(f"loading the embedded model with adapter {adapter!r} ...")
     llm = _backend("hf", None, adapter, None, threads)
     rows = ablate(llm, eval_data, settings, out / "ablation", modes=[m.strip() for m in modes.split(",") if m.strip()],
                   progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
-    _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, K=4 P=4 R=2, seed {seed}")
+    _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, K=4 P=4 R=1, seed {seed}")
     report = build_report(out / "ablation", title="dvvln demo")
     typer.echo(f"report: {report}   ({time.perf_counter() - begin:.0f} s)")
 

@@ -51,7 +51,7 @@ class EvalSettings:
     selector: str = "dual"
     K: int = 4
     P: int = 4
-    R: int = 2
+    R: int = 1
     temperature: float = 0.7
     verify_temperature: float = 1.0
     top_p: float = 0.95
