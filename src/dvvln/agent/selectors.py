@@ -90,7 +90,7 @@ class AdaptiveDualSelector:
 
     name = "dual-adaptive"
 
-    def __init__(self, samples: int = 4, judgements: int = 4, entities: int = 2, temperature: float = 0.7,
+    def __init__(self, samples: int = 4, judgements: int = 4, entities: int = 1, temperature: float = 0.7,
                  verify_temperature: float = 1.0):
         self.samples = samples
         self.temperature = temperature

@@ -139,7 +139,7 @@ def semantic_match(answer: str, entity: str) -> bool:
 class MaskedEntityVerifier:
     """S_MEV = sum over R masked entities of exact recoveries among P samples."""
 
-    def __init__(self, entities: int = 2, samples: int = 4, temperature: float = 1.0, top_p: float = 1.0, expected: bool = False):
+    def __init__(self, entities: int = 1, samples: int = 4, temperature: float = 1.0, top_p: float = 1.0, expected: bool = False):
         self.entities = entities
         self.samples = samples
         self.temperature = temperature
