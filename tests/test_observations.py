@@ -103,3 +103,12 @@ def test_navcot_36_view_layout(line_world):
     assert [o.caption for o in obs.options[1:]] == ["view 12", "view 15", "view 18"]
     assert NavCoTCaptions.view_index(0.0, D(-30)) == 0
     assert NavCoTCaptions.view_index(D(330), D(30)) == 35
+
+
+def test_captions_are_shortened_consistently(line_world):
+    _navgpt(line_world, "scanA", {"B": [f"a long caption number {i} with many words, too many to keep." for i in range(8)]})
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    obs = ObservationBuilder(NavGPTCaptions(line_world), max_caption_words=4).observe(graph, "B", 0.0)
+    assert obs.options[1].caption == "a long caption number"
+    whole = ObservationBuilder(NavGPTCaptions(line_world)).observe(graph, "B", 0.0)
+    assert whole.options[1].caption == "a long caption number 0 with many words, too many to keep"

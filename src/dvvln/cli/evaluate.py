@@ -28,6 +28,7 @@ SeedOpt = typer.Option(0, "--seed", help="Seed of every sampled draw.")
 TempOpt = typer.Option(0.7, "--temperature", help="Sampling temperature of the K candidates.")
 VTempOpt = typer.Option(1.0, "--verify-temperature", help="Temperature of verification samples (1.0 samples the model's own probability).")
 CaptionsOpt = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized, navgpt, navcot.")
+CaptionWordsOpt = typer.Option(12, "--caption-words", help="Cut option captions to N words (0 = whole); match the adapter's training labels.")
 BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in lock step (default: all).")
 EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
 ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
@@ -85,7 +86,7 @@ def eval_command(
     split: str = SplitOpt, selector: str = SelectorOpt, adapter: str = AdapterOpt, out: Path = OutOpt,
     limit: Optional[int] = LimitOpt, K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt,
     model: Optional[str] = ModelOpt, backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt,
-    temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt,
+    temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
     example: bool = ExampleOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
@@ -93,7 +94,7 @@ def eval_command(
 ) -> None:
     """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json and per-step traces."""
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, selector=selector, K=K, P=P, R=R, temperature=temperature,
+                         captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
@@ -117,7 +118,7 @@ def ablate_command(
     split: str = SplitOpt, adapter: str = AdapterOpt, out: Path = OutOpt, limit: Optional[int] = LimitOpt,
     K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt,
     backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt,
-    verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, batch_episodes: Optional[int] = BatchOpt,
+    verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt,
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
 ) -> None:
@@ -125,7 +126,7 @@ def ablate_command(
     from dvvln.eval.experiments import ablate
 
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
+                         captions=captions, caption_words=caption_words or None, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
@@ -141,7 +142,7 @@ def sweep_command(
     split: str = SplitOpt, adapter: str = AdapterOpt, out: Path = OutOpt, limit: Optional[int] = LimitOpt,
     R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt, backend: str = BackendOpt,
     base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt, verify_temperature: float = VTempOpt,
-    captions: str = CaptionsOpt, batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt,
+    captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt,
     threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
     selector: str = typer.Option("dual", "--selector", help="Selector whose sensitivity is swept."),
     ks: str = typer.Option("1,2,4,6,8", "--Ks", help="K values (at P=4)."),
@@ -151,7 +152,7 @@ def sweep_command(
     from dvvln.eval.experiments import sweep
 
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
+                         captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)

@@ -289,12 +289,33 @@ class Observation:
         return "[" + ", ".join(o.text for o in self.options) + "]"
 
 
-class ObservationBuilder:
-    """Builds observations from a graph store and a caption source, counting gaps."""
+DEFAULT_CAPTION_WORDS = 12
+"""Option captions are cut to this many words by default: the key objects come first in
+both caption layouts, and prompt length dominates training and inference cost on CPU."""
 
-    def __init__(self, captions: CaptionSource, objects: Optional[NavGPTObjects] = None):
+
+def shorten_caption(text: str, max_words: Optional[int]) -> str:
+    if not max_words:
+        return text
+    words = text.split()
+    if len(words) <= max_words:
+        return text
+    return " ".join(words[:max_words]).rstrip(",;:.")
+
+
+class ObservationBuilder:
+    """Builds observations from a graph store and a caption source, counting gaps.
+
+    ``max_caption_words`` shortens option captions (None keeps them whole); training
+    labels and evaluation must use the same value, which is why both default to
+    :data:`DEFAULT_CAPTION_WORDS`.
+    """
+
+    def __init__(self, captions: CaptionSource, objects: Optional[NavGPTObjects] = None,
+                 max_caption_words: Optional[int] = None):
         self.captions = captions
         self.objects = objects
+        self.max_caption_words = max_caption_words
         self.counts: Counter = Counter()
 
     def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True) -> Observation:
@@ -318,7 +339,7 @@ class ObservationBuilder:
                     Option(
                         letter=option_letter(k), viewpoint=neighbour,
                         direction=direction_phrase(relative, elevation),
-                        caption=MISSING_CAPTION if caption_missing else text,
+                        caption=MISSING_CAPTION if caption_missing else shorten_caption(text, self.max_caption_words),
                         relative_heading=relative, heading=absolute, elevation=elevation,
                         distance=graph.edge_length(viewpoint, neighbour),
                         caption_missing=caption_missing, objects=objects,

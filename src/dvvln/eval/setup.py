@@ -13,7 +13,7 @@ from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import NavGPTObjects, ObservationBuilder, caption_source
+from dvvln.env.observations import DEFAULT_CAPTION_WORDS, NavGPTObjects, ObservationBuilder, caption_source
 from dvvln.llm.base import LLMBackend
 
 ADAPTERS_DIR = Path(__file__).resolve().parent.parent / "adapters"
@@ -48,6 +48,7 @@ class EvalSettings:
     annotations: Optional[str] = None
     limit: Optional[int] = None
     captions: str = "navgpt-summarized"
+    caption_words: Optional[int] = DEFAULT_CAPTION_WORDS
     selector: str = "dual"
     K: int = 4
     P: int = 4
@@ -80,7 +81,8 @@ def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
     if settings.limit is not None:
         episodes = episodes[: settings.limit]
     graphs = GraphStore(layout.connectivity_dir(root))
-    observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root))
+    observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root),
+                                  max_caption_words=settings.caption_words or None)
     bbox = BBoxIndex(layout.bbox_dir(root)) if settings.dataset == "reverie" else None
     return EvalData(root, episodes, graphs, observer, bbox)
 
