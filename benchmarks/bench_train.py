@@ -1,0 +1,182 @@
+"""Training throughput of bias tuning on the embedded SmolLM2-135M: the optimized loop
+against a naive fp32 loop, measured in the same process on the same examples.
+
+    .venv/bin/python benchmarks/bench_train.py [--examples 48] [--episodes 40] [--ablate]
+
+Examples are real CoT step records (R2R train via ../shared/data or $DVVLN_DATA, or a
+synthetic world passed with --data), built with `dvvln.train.labels`.
+
+Naive: the prompt with the in-context example (as the agent is prompted), shuffled
+batches of 8 padded to the longest, fp32, transformers' own loss (LM head over every
+position). Optimized: the training prompt without the example, length-bucketed
+batches under a token budget, bf16 autocast with fp32 master weights, LM head on
+target positions only (what `dvvln train` does by default).
+
+Reported: examples/s (supervised steps per second, the throughput that decides how
+long a training run takes), tokens/s over real (non-pad) tokens, padding share, peak
+resident memory of a step, and ratios optimized / naive. Every lever is also measured
+on its own with --ablate. Configurations are run round-robin, one batch each in
+turn, so load from other processes on a shared CPU affects all of them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from dvvln.env.data_root import connectivity_dir, resolve_data_root
+from dvvln.env.datasets import load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.llm.adapters import apply_normbias, load_causal_lm, mark_normbias_trainable
+from dvvln.train.data import collate, plan_batches, tokenize_records
+from dvvln.train.entities import SpacyEntityExtractor
+from dvvln.train.labels import LabelBuilder, LabelConfig
+from dvvln.train.matching import LexicalMatcher
+from dvvln.train.trainer import target_loss_sum
+
+
+def build_records(root: Path, episodes: int, in_context_example: bool) -> list[dict]:
+    chosen = load_episodes(root, "r2r", "train")[:episodes]
+    builder = LabelBuilder(
+        GraphStore(connectivity_dir(root)), ObservationBuilder(NavGPTCaptions(root, summarized=True)),
+        SpacyEntityExtractor(), LexicalMatcher(), LabelConfig(tasks=("cot",), in_context_example=in_context_example),
+    )
+    return list(builder.records(chosen))
+
+
+class Config:
+    """One training configuration: its batches, optimizer and running totals."""
+
+    def __init__(self, name, model, tokenizer, records, *, batching, autocast, target_head, examples,
+                 batch_size, batch_tokens):
+        self.name, self.model, self.autocast, self.target_head = name, model, autocast, target_head
+        chosen, _ = tokenize_records(records[:examples], tokenizer, max_length=2048)
+        lengths = [len(e) for e in chosen]
+        plan = plan_batches(lengths, seed=0, epoch=0, batching=batching, batch_size=batch_size,
+                            batch_tokens=max(batch_tokens, max(lengths)), max_batch_size=64)
+        self.batches = [collate([chosen[i] for i in b], tokenizer.pad_token_id) for b in plan]
+        self.examples, self.mean_len = len(chosen), sum(lengths) / len(lengths)
+        self.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+        self.seconds = 0.0
+        self.real = self.padded = 0
+        self.peak_gib = 0.0
+        self.done = 0
+
+    def step(self, batch, timed: bool = True) -> None:
+        _reset_peak()
+        started = time.perf_counter()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.target_head:
+            loss, count = target_loss_sum(self.model, batch, "bf16" if self.autocast else "none")
+            (loss / count).backward()
+        else:
+            context = torch.autocast("cpu", dtype=torch.bfloat16) if self.autocast else torch.autocast("cpu", enabled=False)
+            with context:
+                loss = self.model(**batch).loss
+            loss.float().backward()
+        self.optimizer.step()
+        if timed:
+            self.seconds += time.perf_counter() - started
+            self.real += int(batch["attention_mask"].sum())
+            self.padded += batch["input_ids"].numel()
+            self.done += 1
+        self.peak_gib = max(self.peak_gib, _peak_gib())
+
+    def result(self) -> dict:
+        return {
+            "examples_s": self.examples / self.seconds, "tok_s": self.real / self.seconds,
+            "padding": 1 - self.real / self.padded, "seconds": self.seconds, "batches": len(self.batches),
+            "mean_batch": self.examples / len(self.batches), "mean_len": self.mean_len, "peak_gib": self.peak_gib,
+        }
+
+
+def _reset_peak() -> None:
+    """Reset the kernel's peak-RSS counter so each step's peak is its own."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def _peak_gib() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / (1 << 20)
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1 << 20)
+
+
+def measure(configs: list[Config]) -> None:
+    """One untimed warm-up step each, then round-robin over the configurations so a
+    change in machine load (the CPU is shared) hits all of them alike."""
+    for config in configs:
+        config.step(config.batches[0], timed=False)
+    while any(c.done < len(c.batches) for c in configs):
+        for config in configs:
+            if config.done < len(config.batches):
+                config.step(config.batches[config.done])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=None, help="data root (default: $DVVLN_DATA or ../shared/data)")
+    parser.add_argument("--episodes", type=int, default=40, help="R2R train episodes to label")
+    parser.add_argument("--examples", type=int, default=48, help="step examples trained on per configuration")
+    parser.add_argument("--batch-size", type=int, default=6, help="naive batch size (8 needs about 10 GiB)")
+    parser.add_argument("--batch-tokens", type=int, default=3072, help="optimized padded-token budget per batch")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--ablate", action="store_true", help="also measure each lever on its own")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    root = resolve_data_root(args.data)
+    long_records = build_records(root, args.episodes, in_context_example=True)
+    short_records = build_records(root, args.episodes, in_context_example=False)
+    if len(short_records) < args.examples:
+        print(f"only {len(short_records)} step records from {args.episodes} episodes; raise --episodes", file=sys.stderr)
+        return 2
+    model, tokenizer = load_causal_lm("embedded", dtype="fp32")
+    apply_normbias(model)
+    trainable = mark_normbias_trainable(model)
+    model.train()
+    print(f"SmolLM2-135M bias tuning, {trainable:,} trainable parameters, {torch.get_num_threads()} threads, "
+          f"{args.examples} examples per configuration")
+    common = dict(examples=args.examples, batch_size=args.batch_size, batch_tokens=args.batch_tokens)
+    naive = dict(batching="random", autocast=False, target_head=False)
+    best = dict(batching="bucket", autocast=True, target_head=True)
+    specs = [("naive: fp32, example prompts, batch %d, full LM head" % args.batch_size, long_records, naive)]
+    if args.ablate:
+        specs += [
+            ("  naive + bf16 autocast", long_records, {**naive, "autocast": True}),
+            ("  naive + length bucketing", long_records, {**naive, "batching": "bucket"}),
+            ("  naive + target-only LM head", long_records, {**naive, "target_head": True}),
+            ("  naive + short prompts", short_records, naive),
+            ("  optimized but example prompts", long_records, best),
+        ]
+    specs.append(("optimized: bf16, short prompts, bucketed, target head", short_records, best))
+    configs = [Config(name, model, tokenizer, records, **options, **common) for name, records, options in specs]
+    measure(configs)
+    results = [(c.name, c.result()) for c in configs]
+    for name, r in results:
+        print(f"{name:56s} {r['examples_s']:6.2f} ex/s {r['tok_s']:6.0f} tok/s  padding {100 * r['padding']:4.1f}%  "
+              f"{r['batches']} batches of {r['mean_batch']:.1f} x {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  "
+              f"peak {r['peak_gib']:.1f} GiB")
+    base, top = results[0][1], results[-1][1]
+    for name, r in results[1:]:
+        print(f"ratio {name.strip()} / naive: {r['examples_s'] / base['examples_s']:.2f}x examples/s, "
+              f"{r['tok_s'] / base['tok_s']:.2f}x tokens/s")
+    print(f"RATIO optimized/naive: {top['examples_s'] / base['examples_s']:.2f}x examples/s, "
+          f"{top['tok_s'] / base['tok_s']:.2f}x tokens/s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

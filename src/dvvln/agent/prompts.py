@@ -1,0 +1,245 @@
+"""Prompt and target builders shared by the navigator, the verifiers and training.
+
+One module owns every text format so the agent at inference time and the training
+sets written by :mod:`dvvln.train.labels` can never drift apart. Layering: the agent
+layer sits below ``train``, so training imports these builders from here.
+
+Formats (paper, section III-B):
+
+    Input: Instruction: {I} Observation: [A. stop, B. go forward to <...>] History: {H}
+    Output: Prediction: {landmark}. View match: {X} supports the prediction. Action: {X}.
+
+Every prompt ends with a cue (``Output:``, ``Answer:``, ``Masked entity:``) and every
+target starts with a space, so ``prompt + target`` is the text the model is trained on
+and generation continues exactly where training supervised it.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Sequence
+
+from dvvln.env.observations import option_letter
+
+TASKS = ("pred", "vm", "act", "cot", "tfv", "mev")
+"""Task names used in the training JSONL: three pretraining tasks, the full CoT and
+the two verifier tasks."""
+
+PRETRAIN_TASKS = ("pred", "vm", "act")
+FINETUNE_TASKS = ("cot",)
+VERIFIER_TASKS = ("tfv", "mev")
+
+NAVIGATION_TASK_LINE = (
+    "Navigate a house by following the instruction. Think in three steps: predict the "
+    "next landmark, match it to an option, then choose the action letter."
+)
+
+_TASK_LINES = {
+    "pred": "Navigate a house by following the instruction. Predict the landmark you will see next.",
+    "vm": "Navigate a house by following the instruction. Name the option whose view matches what comes next.",
+    "act": "Navigate a house by following the instruction. Choose the action letter for the next step.",
+    "cot": NAVIGATION_TASK_LINE,
+}
+
+TFV_TASK_LINE = (
+    "Check a navigation decision. Given the instruction, history, observation and a "
+    "candidate, answer True if the candidate is the correct next step, else False."
+)
+
+MEV_TASK_LINE = (
+    "One landmark of the instruction is hidden as [MASK]. Assume the candidate action "
+    "was taken and name the hidden landmark."
+)
+
+MASK_TOKEN = "[MASK]"
+
+IN_CONTEXT_EXAMPLE = (
+    "Input: Instruction: Walk past the sofa and stop at the bathroom door. "
+    "Observation: [A. stop, B. go forward to <a sofa>, C. turn right to <a bathroom door>] "
+    "History: Step 1. go forward to <a sofa>.\n"
+    "Output: Prediction: bathroom door. View match: C supports the prediction. Action: C."
+)
+
+_LETTERED = re.compile(r"^([A-Z]{1,2})\. \S")
+_LETTER = re.compile(r"^[A-Z]{1,2}$")
+
+
+def letter_options(texts: Sequence[str]) -> list[str]:
+    """Prefix option descriptions with their letters: ["stop", "go ..."] -> ["A. stop", "B. go ..."]."""
+    return [f"{option_letter(i)}. {text}" for i, text in enumerate(texts)]
+
+
+def _check_options(observation_options: Sequence[str]) -> None:
+    if not observation_options:
+        raise ValueError("an observation needs at least one option (A. stop)")
+    for i, option in enumerate(observation_options):
+        match = _LETTERED.match(option)
+        if match is None or match.group(1) != option_letter(i):
+            raise ValueError(
+                f"option {i} must start with '{option_letter(i)}. ' (got {option!r}); "
+                "use letter_options() to letter plain descriptions"
+            )
+
+
+def format_observation(observation_options: Sequence[str]) -> str:
+    _check_options(observation_options)
+    return "[" + ", ".join(observation_options) + "]"
+
+
+def format_history(history: Sequence[str]) -> str:
+    """``Step 1. go forward to <...>. Step 2. ...``; ``none`` before the first move."""
+    if not history:
+        return "none."
+    return " ".join(f"Step {i}. {text.rstrip('.')}." for i, text in enumerate(history, start=1))
+
+
+def format_input(instruction: str, observation_options: Sequence[str], history: Sequence[str]) -> str:
+    """The ``Input:`` line shared by every task."""
+    instruction = " ".join(instruction.split())
+    return (
+        f"Input: Instruction: {instruction} Observation: {format_observation(observation_options)} "
+        f"History: {format_history(history)}"
+    )
+
+
+def build_navigation_prompt(
+    instruction: str,
+    observation_options: list[str],
+    history: list[str],
+    in_context_example: bool = True,
+) -> str:
+    """The paper's navigation prompt; the model continues with :func:`cot_target`."""
+    return build_task_prompt("cot", instruction, observation_options, history, in_context_example)
+
+
+def build_task_prompt(
+    task: str,
+    instruction: str,
+    observation_options: Sequence[str],
+    history: Sequence[str],
+    in_context_example: bool = False,
+) -> str:
+    """Prompt for one of the navigation tasks (pred, vm, act, cot).
+
+    The three pretraining tasks share the input and differ only in the task line, so a
+    model learns each CoT step on its own before the full chain (paper, section IV-C).
+    """
+    if task not in _TASK_LINES:
+        raise ValueError(f"unknown navigation task {task!r}: expected one of {sorted(_TASK_LINES)}")
+    parts = [_TASK_LINES[task]]
+    if in_context_example:
+        parts.append(IN_CONTEXT_EXAMPLE)
+    parts.append(format_input(instruction, observation_options, history))
+    parts.append("Output:")
+    return "\n".join(parts)
+
+
+def _clean_landmark(landmark: str) -> str:
+    text = " ".join(landmark.split()).strip().rstrip(".")
+    if not text:
+        raise ValueError("landmark must be a non-empty phrase")
+    return text
+
+
+def _check_letter(letter: str) -> str:
+    if not _LETTER.match(letter):
+        raise ValueError(f"action must be an option letter (A, B, ..., AA), got {letter!r}")
+    return letter
+
+
+def prediction_target(landmark: str) -> str:
+    return f" Prediction: {_clean_landmark(landmark)}."
+
+
+def view_match_target(letter: str) -> str:
+    return f" View match: {_check_letter(letter)} supports the prediction."
+
+
+def action_target(letter: str) -> str:
+    return f" Action: {_check_letter(letter)}."
+
+
+def cot_target(landmark: str, letter: str, view_letter: str | None = None) -> str:
+    """`` Prediction: {U}. View match: {V} supports the prediction. Action: {a}.``"""
+    view_letter = letter if view_letter is None else view_letter
+    return prediction_target(landmark) + view_match_target(view_letter) + action_target(letter)
+
+
+def task_target(task: str, landmark: str, letter: str) -> str:
+    """Target text of a navigation task for a ground-truth landmark and action letter."""
+    if task == "pred":
+        return prediction_target(landmark)
+    if task == "vm":
+        return view_match_target(letter)
+    if task == "act":
+        return action_target(letter)
+    if task == "cot":
+        return cot_target(landmark, letter)
+    raise ValueError(f"unknown navigation task {task!r}")
+
+
+def build_tfv_prompt(
+    instruction: str,
+    observation_options: Sequence[str],
+    history: Sequence[str],
+    candidate_cot: str,
+) -> str:
+    """True-False verification of one candidate chain of thought; target " True"/" False"."""
+    candidate = " ".join(candidate_cot.split())
+    return "\n".join(
+        [
+            TFV_TASK_LINE,
+            format_input(instruction, observation_options, history),
+            f"Candidate: {candidate}",
+            "Is the candidate the correct next step? Answer:",
+        ]
+    )
+
+
+def tfv_target(is_correct: bool) -> str:
+    return " True" if is_correct else " False"
+
+
+def mask_entity(instruction: str, entity: str) -> str:
+    """Replace the first whole-word, case-insensitive occurrence of entity by [MASK]."""
+    entity = " ".join(entity.split())
+    if not entity:
+        raise ValueError("cannot mask an empty entity")
+    words = [re.escape(w) for w in entity.split(" ")]
+    pattern = re.compile(r"(?<![\w])" + r"\s+".join(words) + r"(?![\w])", re.IGNORECASE)
+    masked, count = pattern.subn(MASK_TOKEN, " ".join(instruction.split()), count=1)
+    if count == 0:
+        raise ValueError(f"entity {entity!r} does not occur in instruction {instruction!r}")
+    return masked
+
+
+def build_mev_prompt(
+    masked_instruction: str,
+    observation_options: Sequence[str],
+    history: Sequence[str],
+    candidate_action: str,
+) -> str:
+    """Masked-entity verification: recover the [MASK]ed entity assuming the candidate
+    action (the full option text, e.g. ``C. turn right to <a door>``) was taken."""
+    if MASK_TOKEN not in masked_instruction:
+        raise ValueError(f"masked instruction has no {MASK_TOKEN}: {masked_instruction!r}")
+    return "\n".join(
+        [
+            MEV_TASK_LINE,
+            format_input(masked_instruction, observation_options, history),
+            f"Action taken: {' '.join(candidate_action.split())}",
+            "Masked entity:",
+        ]
+    )
+
+
+def mev_target(entity: str) -> str:
+    return f" {_clean_landmark(entity)}"
+
+
+_PUNCT = re.compile(r"[^\w\s]")
+
+
+def normalize_entity(text: str) -> str:
+    """Normalized form for MEV exact match: lowercase, no punctuation, single spaces."""
+    return " ".join(_PUNCT.sub(" ", text.lower()).split())

@@ -1,0 +1,162 @@
+"""`dvvln labels` (CoT training sets from expert trajectories) and `dvvln train`
+(normBias bias tuning or LoRA)."""
+
+from __future__ import annotations
+
+from dvvln.env.observations import DEFAULT_CAPTION_WORDS
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from dvvln.cli.common import DataOption, data_root_or_exit
+
+
+def _split_list(value: Optional[str]) -> tuple[str, ...]:
+    return tuple(t.strip() for t in value.split(",") if t.strip()) if value else ()
+
+
+def labels(
+    out: Path = typer.Option(..., "--out", help="Output JSONL file (written atomically)."),
+    data: Optional[Path] = DataOption,
+    dataset: str = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie."),
+    split: str = typer.Option("train", "--split", help="Split to label (train, val_seen, ...)."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="Annotation file overriding the split file."),
+    captions: str = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized (short prompts), navgpt, navcot."),
+    caption_words: int = typer.Option(DEFAULT_CAPTION_WORDS, "--caption-words", help="Cut option captions to N words (0 = whole); use the same value at evaluation."),
+    extractor: str = typer.Option("spacy", "--extractor", help="Instruction entity extractor: spacy (noun chunks) or llm (prompted model)."),
+    llm_model: str = typer.Option("embedded", "--llm-model", help="Model for --extractor llm (directory, GGUF file or 'embedded')."),
+    matcher: str = typer.Option("minilm", "--matcher", help="Entity-to-view matcher: minilm (sentence embeddings), lexical (word overlap) or clip (images)."),
+    clip_model: Optional[Path] = typer.Option(None, "--clip-model", help="Local CLIP checkpoint directory for --matcher clip."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Per-view images <scan>/<vp>/<ix>.jpg for --matcher clip."),
+    tasks: str = typer.Option("pred,vm,act,cot", "--tasks", help="Navigation tasks to write (comma list of pred, vm, act, cot)."),
+    verifier: bool = typer.Option(False, "--verifier/--no-verifier", help="Also write TFV and MEV verifier training records (off in the paper's setup)."),
+    tfv_negatives: int = typer.Option(1, "--tfv-negatives", help="Wrong candidates per step for TFV (False examples)."),
+    mev_entities: int = typer.Option(1, "--mev-entities", help="Masked entities per step for MEV."),
+    in_context_example: bool = typer.Option(False, "--example/--no-example", help="Put the in-context example into cot prompts (longer, slower training)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the verifier negative and mask draws."),
+) -> None:
+    """Build step-wise CoT labels (Prediction / View match / Action) along the reference
+    paths and write training records {task, episode_id, step, prompt, target, ...}."""
+    from dvvln.env import data_root as layout
+    from dvvln.env.datasets import load_episodes
+    from dvvln.env.errors import DataFormatError
+    from dvvln.env.graph import GraphStore
+    from dvvln.env.observations import ObservationBuilder, caption_source
+    from dvvln.train.entities import LLMEntityExtractor, SpacyEntityExtractor
+    from dvvln.train.labels import LabelBuilder, LabelConfig, write_jsonl
+    from dvvln.train.matching import make_matcher
+
+    root = data_root_or_exit(data)
+    try:
+        config = LabelConfig(
+            tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
+            mev_entities=mev_entities, in_context_example=in_context_example, seed=seed,
+        )
+        episodes = load_episodes(root, dataset, split, annotations)
+        if limit is not None:
+            episodes = episodes[:limit]
+        if extractor == "spacy":
+            entity_extractor = SpacyEntityExtractor()
+        elif extractor == "llm":
+            from dvvln.llm.hf import HFBackend
+
+            entity_extractor = LLMEntityExtractor(HFBackend(llm_model), fallback=SpacyEntityExtractor())
+        else:
+            raise ValueError(f"unknown extractor {extractor!r}: expected spacy or llm")
+        builder = LabelBuilder(
+            GraphStore(layout.connectivity_dir(root)), ObservationBuilder(caption_source(root, captions), max_caption_words=caption_words or None),
+            entity_extractor, make_matcher(matcher, clip_model, images), config,
+        )
+        count = write_jsonl(builder.records(episodes), out)
+    except (DataFormatError, FileNotFoundError, ValueError, RuntimeError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+    typer.echo(f"wrote {count:,} records to {out}")
+    typer.echo(json.dumps(builder.stats.as_dict()))
+
+
+def train(
+    train_file: Path = typer.Option(..., "--train", help="Training JSONL written by `dvvln labels`."),
+    out: Path = typer.Option(..., "--out", help="Run directory: checkpoints/, train_log.jsonl, adapter/ (the final adapter)."),
+    val: Optional[Path] = typer.Option(None, "--val", help="Validation JSONL for the periodic validation loss."),
+    method: str = typer.Option("normbias", "--method", help="normbias (bias + norm tuning, the paper's) or lora (PEFT)."),
+    model: str = typer.Option("embedded", "--model", help="Base model: 'embedded' (SmolLM2-135M) or a directory / GGUF file."),
+    stage: str = typer.Option("finetune", "--stage", help="pretrain (pred,vm,act), finetune (cot), verifier (tfv,mev), all, or both (pretrain then finetune)."),
+    tasks: Optional[str] = typer.Option(None, "--tasks", help="Explicit comma list of record tasks, overriding --stage."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Adapter to start from (e.g. the pretrain stage's adapter)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Optimizer steps (overrides --epochs)."),
+    epochs: Optional[float] = typer.Option(None, "--epochs", help="Passes over the data (default 1 when --steps is not given)."),
+    lr: float = typer.Option(1e-3, "--lr", help="Peak learning rate (AdamW)."),
+    weight_decay: float = typer.Option(0.02, "--weight-decay", help="AdamW weight decay (matrices; 1-D tensors only with --decay-1d)."),
+    decay_1d: bool = typer.Option(False, "--decay-1d/--no-decay-1d", help="Also decay biases and norm weights."),
+    warmup: float = typer.Option(0.05, "--warmup", help="Linear warm-up: a fraction of the run (<1) or a step count."),
+    batching: str = typer.Option("bucket", "--batching", help="bucket (length-bucketed, token budget) or random (fixed --batch-size)."),
+    batch_tokens: int = typer.Option(3072, "--batch-tokens", help="Padded tokens per micro-batch for bucketed batching (3072 keeps SmolLM2-135M bias tuning near 6 GiB)."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Examples per micro-batch for random batching."),
+    grad_accum: int = typer.Option(1, "--grad-accum", help="Micro-batches per optimizer step."),
+    max_length: int = typer.Option(1024, "--max-length", help="Longest example in tokens (prompts are cut from the left)."),
+    autocast: str = typer.Option("bf16", "--autocast", help="bf16 (fp32 weights, bf16 compute; 2x on CPUs with AMX/AVX512-BF16) or none."),
+    seed: int = typer.Option(0, "--seed", help="Seed of data order and initialisation."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint in --out (same step, same data order)."),
+    save_every: int = typer.Option(200, "--save-every", help="Checkpoint every N steps."),
+    eval_every: int = typer.Option(200, "--eval-every", help="Validation loss every N steps."),
+    val_limit: int = typer.Option(256, "--val-limit", help="Validation records used."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N training records (of the chosen tasks)."),
+    lora_r: int = typer.Option(8, "--lora-r", help="LoRA rank."),
+    lora_alpha: int = typer.Option(16, "--lora-alpha", help="LoRA alpha."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch (default: torch's choice)."),
+    val_accuracy: int = typer.Option(0, "--val-accuracy", help="After training, greedy step accuracy on the first N cot/act records of --val."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+) -> None:
+    """Parameter-efficient training on CoT records: loss on target tokens only, AdamW with
+    warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
+    from dvvln.env.errors import DataFormatError
+    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.train.trainer import TrainConfig, command_line, train as run_train, train_both
+
+    try:
+        config = TrainConfig(
+            train=str(train_file), out=str(out), val=str(val) if val else None, model=model, method=method,
+            stage="finetune" if stage == "both" else stage, tasks=_split_list(tasks),
+            init=str(init) if init else None, steps=steps, epochs=epochs, lr=lr, weight_decay=weight_decay,
+            decay_1d=decay_1d, warmup=warmup, batching=batching, batch_tokens=batch_tokens,
+            batch_size=batch_size, grad_accum=grad_accum, max_length=max_length, autocast=autocast,
+            seed=seed, resume=resume, save_every=save_every, eval_every=eval_every, val_limit=val_limit,
+            limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
+            command=command_line(),
+        )
+        results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [
+            run_train(config, progress=progress, log=typer.echo)
+        ]
+    except (DataFormatError, ModelLoadError, FileNotFoundError, FileExistsError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from error
+    final = results[-1]
+    if val_accuracy > 0:
+        if val is None:
+            typer.echo("error: --val-accuracy needs --val", err=True)
+            raise typer.Exit(2)
+        from dvvln.llm.hf import HFBackend
+        from dvvln.train.data import read_records
+        from dvvln.train.evaluate import step_accuracy
+
+        records = read_records(val, tasks=("cot", "act"), limit=val_accuracy)
+        backend = HFBackend.from_model(final.model, final.tokenizer, autocast=autocast == "bf16")
+        final.model.eval()
+        report = step_accuracy(backend, records)
+        typer.echo(json.dumps({k: v for k, v in report.items() if k != "examples"}))
+    typer.echo(
+        f"adapter: {final.adapter} ({final.trainable_parameters:,} trainable parameters, {final.steps} steps, "
+        f"loss {final.final_loss:.4f}" + (f", val_loss {final.val_loss:.4f}" if final.val_loss is not None else "")
+        + f", {final.tokens_per_second:,.0f} tok/s)"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command("labels")(labels)
+    app.command("train")(train)

@@ -1,0 +1,559 @@
+"""Local Hugging Face backend: any causal LM from a safetensors directory or GGUF.
+
+Why a hand-written decoding loop instead of ``model.generate``:
+
+* n samples per prompt share one prefill: the prompt's KV cache is computed once
+  and repeated n times (the verifier and the K candidates dominate the cost).
+* every returned sample has its own random stream, seeded from (seed, sample
+  index, prompt text), so a prompt's samples do not depend on which other prompts
+  share its batch or on their order -- resumable evaluation gives the same texts.
+* rows that hit EOS or a stop string leave the batch at once (their KV cache rows
+  are dropped), rather than being padded along until the slowest row finishes.
+* prefill computes logits for the last position only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import torch
+
+from dvvln.llm.adapters import (
+    count_parameters,
+    load_causal_lm,
+    prepare_tokenizer,
+    read_adapter_config,
+    resolve_device,
+)
+from dvvln.llm.base import TokenUsage
+from dvvln.llm.util import cut_at_stop, normalize_stop, row_seed, validate_sampling
+
+
+@lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """True when the CPU has native bf16 matrix instructions (AVX512-BF16 or AMX),
+    where bf16 autocast speeds up prefill about 3x; elsewhere it is emulated."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def common_prefix_length(a: Sequence[int], b: Sequence[int]) -> int:
+    length = min(len(a), len(b))
+    for index in range(length):
+        if a[index] != b[index]:
+            return index
+    return length
+
+
+def _new_cache(model):
+    from transformers import DynamicCache
+
+    try:
+        return DynamicCache(config=model.config)
+    except TypeError:
+        return DynamicCache()
+
+
+def _cache_keyword(model) -> str:
+    """transformers 5.2x renamed ``past_key_values`` to ``cache``; support both."""
+    import inspect
+
+    parameters = inspect.signature(model.forward).parameters
+    return "cache" if "cache" in parameters else "past_key_values"
+
+
+class HFBackend:
+    """Batched generation and scoring with a local transformers causal LM.
+
+    ``dtype``: "auto" (fp32 on CPU, bf16 on a bf16-capable GPU), "fp32" or "bf16".
+    ``autocast``: "auto" runs fp32 weights under bf16 autocast on CPUs with native
+    bf16 (faster, slightly different numbers); True/False force it.
+    ``batch_size``: most sequences decoded at once (prompts x samples).
+    ``max_batch_tokens``: cap on padded tokens in one prefill/scoring forward.
+    """
+
+    def __init__(
+        self,
+        model: str | Path | None = "embedded",
+        adapter: str | Path | None = None,
+        device: str = "auto",
+        dtype: str = "auto",
+        threads: Optional[int] = None,
+        batch_size: int = 16,
+        autocast: bool | str = "auto",
+        max_batch_tokens: int = 8192,
+        name: Optional[str] = None,
+    ) -> None:
+        if threads is not None:
+            if threads < 1:
+                raise ValueError(f"threads must be >= 1, got {threads}")
+            torch.set_num_threads(threads)
+        torch_device = resolve_device(device)
+        loaded, tokenizer = load_causal_lm(
+            model, adapter=adapter, dtype=dtype, device=str(torch_device)
+        )
+        self.adapter = str(adapter) if adapter is not None else None
+        self.adapter_config = read_adapter_config(adapter) if adapter is not None else None
+        if model is not None:
+            self.source = str(model)
+        else:
+            self.source = str((self.adapter_config or {}).get("base_model", "embedded"))
+        self._setup(loaded, tokenizer, batch_size, autocast, max_batch_tokens, name)
+
+    @classmethod
+    def from_model(
+        cls,
+        model,
+        tokenizer,
+        batch_size: int = 16,
+        autocast: bool | str = False,
+        max_batch_tokens: int = 8192,
+        name: str = "hf:in-memory",
+    ) -> "HFBackend":
+        """Wrap a model already in memory (e.g. mid-training evaluation)."""
+        backend = cls.__new__(cls)
+        backend.source = name
+        backend.adapter = None
+        backend.adapter_config = None
+        prepare_tokenizer(tokenizer)
+        backend._setup(model, tokenizer, batch_size, autocast, max_batch_tokens, name)
+        return backend
+
+    def _setup(self, model, tokenizer, batch_size, autocast, max_batch_tokens, name) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if max_batch_tokens < 1:
+            raise ValueError(f"max_batch_tokens must be >= 1, got {max_batch_tokens}")
+        self.model = model
+        self.tokenizer = tokenizer
+        self.device = next(model.parameters()).device
+        self.dtype = next(model.parameters()).dtype
+        if autocast == "auto":
+            autocast = (
+                self.device.type == "cpu" and self.dtype == torch.float32 and cpu_has_fast_bf16()
+            )
+        self.autocast = bool(autocast)
+        self.batch_size = batch_size
+        self.max_batch_tokens = max_batch_tokens
+        self.name = name or f"hf:{Path(self.source).name}"
+        self.usage = TokenUsage()
+        self.last_usage = TokenUsage()
+        self.last_finish_reasons: list[list[str]] = []
+        self._cache_kw = _cache_keyword(model)
+        eos: set[int] = set()
+        config_eos = getattr(getattr(model, "generation_config", None), "eos_token_id", None)
+        for value in config_eos if isinstance(config_eos, (list, tuple)) else [config_eos]:
+            if value is not None:
+                eos.add(int(value))
+        if tokenizer.eos_token_id is not None:
+            eos.add(int(tokenizer.eos_token_id))
+        self._eos = eos
+        self._max_positions = int(getattr(model.config, "max_position_embeddings", 1 << 30))
+
+    # ------------------------------------------------------------------ helpers
+
+    def info(self) -> dict[str, Any]:
+        """What is loaded, for ``dvvln model info`` and run records."""
+        data: dict[str, Any] = {
+            "name": self.name,
+            "source": self.source,
+            "architecture": type(self.model).__name__,
+            "parameters": count_parameters(self.model),
+            "dtype": str(self.dtype).replace("torch.", ""),
+            "autocast_bf16": self.autocast,
+            "device": str(self.device),
+            "threads": torch.get_num_threads(),
+            "vocab_size": len(self.tokenizer),
+            "max_positions": self._max_positions,
+        }
+        if self.adapter is not None:
+            data["adapter"] = self.adapter
+            data["adapter_method"] = self.adapter_config.get("method")
+            data["adapter_base_model"] = self.adapter_config.get("base_model")
+        return data
+
+    def chat_prompt(self, user: str, system: Optional[str] = None) -> str:
+        """Wrap text in the tokenizer's chat template (instruct models answer better)."""
+        if not getattr(self.tokenizer, "chat_template", None):
+            return user
+        messages = ([{"role": "system", "content": system}] if system else []) + [
+            {"role": "user", "content": user}
+        ]
+        return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+
+    def encode(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=True)["input_ids"])
+
+    def _precision(self):
+        if self.autocast:
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _forward(self, input_ids, attention_mask, position_ids, cache, logits_to_keep: int):
+        kwargs = {
+            "input_ids": input_ids,
+            "attention_mask": attention_mask,
+            "position_ids": position_ids,
+            "use_cache": cache is not None,
+            "logits_to_keep": logits_to_keep,
+        }
+        if cache is not None:
+            kwargs[self._cache_kw] = cache
+        with self._precision():
+            return self.model(**kwargs).logits.float()
+
+    def _left_pad(self, sequences: Sequence[Sequence[int]]):
+        width = max(len(seq) for seq in sequences)
+        pad = self.tokenizer.pad_token_id
+        ids = torch.full((len(sequences), width), pad, dtype=torch.long)
+        mask = torch.zeros((len(sequences), width), dtype=torch.long)
+        for row, seq in enumerate(sequences):
+            if seq:
+                ids[row, width - len(seq) :] = torch.tensor(seq, dtype=torch.long)
+                mask[row, width - len(seq) :] = 1
+        positions = (mask.cumsum(-1) - 1).clamp(min=0)
+        return ids.to(self.device), mask.to(self.device), positions.to(self.device)
+
+    def _chunks(self, lengths: Sequence[int], rows_per_item: int) -> list[list[int]]:
+        """Indices grouped longest-first into batches that respect both limits."""
+        order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
+        items_per_batch = max(1, self.batch_size // rows_per_item)
+        chunks: list[list[int]] = []
+        current: list[int] = []
+        for index in order:
+            width = lengths[current[0]] if current else lengths[index]
+            too_many = len(current) >= items_per_batch
+            too_big = current and (len(current) + 1) * width > self.max_batch_tokens
+            if too_many or too_big:
+                chunks.append(current)
+                current = []
+            current.append(index)
+        if current:
+            chunks.append(current)
+        return chunks
+
+    # --------------------------------------------------------------- generation
+
+    def generate(
+        self,
+        prompts: Sequence[str],
+        n: int = 1,
+        temperature: float = 0.0,
+        top_p: float = 1.0,
+        max_new_tokens: int = 64,
+        stop: Sequence[str] = (),
+        seed: int = 0,
+    ) -> list[list[str]]:
+        """n completions per prompt; temperature 0 is greedy (one decode, n copies)."""
+        if isinstance(prompts, str):
+            raise TypeError("prompts must be a sequence of strings, not one string")
+        validate_sampling(n, temperature, top_p, max_new_tokens)
+        stop = normalize_stop(stop)
+        started = time.perf_counter()
+        usage = TokenUsage(calls=1, prompts=len(prompts))
+        greedy = temperature == 0
+        samples = 1 if greedy else n
+        encoded = [self.encode(prompt) for prompt in prompts]
+        for index, ids in enumerate(encoded):
+            if not ids:
+                raise ValueError(f"prompt {index} encodes to no tokens; give at least one character")
+            if len(ids) + max_new_tokens > self._max_positions:
+                raise ValueError(
+                    f"prompt {index} has {len(ids)} tokens; with max_new_tokens={max_new_tokens} "
+                    f"it exceeds the model's {self._max_positions} positions"
+                )
+        results: list[list[str]] = [[] for _ in prompts]
+        reasons: list[list[str]] = [[] for _ in prompts]
+        # One autocast scope for the whole call: its cache then holds the bf16 copies
+        # of the weights across decode steps instead of re-casting them every step.
+        with self._precision():
+            self._generate_chunks(prompts, encoded, samples, seed, temperature, top_p,
+                                  max_new_tokens, stop, usage, results, reasons)
+        if greedy and n > 1:
+            results = [row * n for row in results]
+            reasons = [row * n for row in reasons]
+        #: Per prompt and sample: "stop" (EOS or a stop string) or "length".
+        self.last_finish_reasons = reasons
+        usage.seconds = time.perf_counter() - started
+        self._account(usage)
+        return results
+
+    def _generate_chunks(self, prompts, encoded, samples, seed, temperature, top_p,
+                         max_new_tokens, stop, usage, results, reasons) -> None:
+        for chunk in self._chunks([len(ids) for ids in encoded], samples):
+            seeds = [row_seed(seed, j, prompts[i]) for i in chunk for j in range(samples)]
+            texts, finished, generated = self._decode_batch(
+                [encoded[i] for i in chunk], samples, seeds, temperature, top_p, max_new_tokens, stop
+            )
+            usage.prompt_tokens += sum(len(encoded[i]) for i in chunk)
+            usage.generated_tokens += generated
+            for position, index in enumerate(chunk):
+                results[index] = texts[position * samples : (position + 1) * samples]
+                reasons[index] = finished[position * samples : (position + 1) * samples]
+
+    def _account(self, usage: TokenUsage) -> None:
+        self.last_usage = usage
+        self.usage.add(usage)
+
+    @torch.inference_mode()
+    def _decode_batch(
+        self,
+        prompt_ids: list[list[int]],
+        samples: int,
+        seeds: list[int],
+        temperature: float,
+        top_p: float,
+        max_new_tokens: int,
+        stop: tuple[str, ...],
+    ) -> tuple[list[str], list[str], int]:
+        rows = len(prompt_ids) * samples
+        if max_new_tokens == 0:
+            return [""] * rows, ["length"] * rows, 0
+        ids, mask, positions = self._left_pad(prompt_ids)
+        cache = _new_cache(self.model)
+        logits = self._forward(ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
+        next_position = positions[:, -1:] + 1
+        if samples > 1:
+            cache.batch_repeat_interleave(samples)
+            logits = logits.repeat_interleave(samples, dim=0)
+            mask = mask.repeat_interleave(samples, dim=0)
+            next_position = next_position.repeat_interleave(samples, dim=0)
+        generators = None
+        if temperature > 0:
+            generators = []
+            for value in seeds:
+                generator = torch.Generator(device="cpu")
+                generator.manual_seed(value)
+                generators.append(generator)
+        active = list(range(rows))
+        outputs: list[list[int]] = [[] for _ in range(rows)]
+        finished = ["length"] * rows
+        generated = 0
+        for step in range(max_new_tokens):
+            tokens = self._choose(logits, active, generators, temperature, top_p)
+            keep: list[int] = []
+            for slot, row in enumerate(active):
+                token = int(tokens[slot])
+                generated += 1
+                if token in self._eos:
+                    finished[row] = "stop"
+                    continue
+                outputs[row].append(token)
+                if stop and self._hit_stop(outputs[row], stop):
+                    finished[row] = "stop"
+                    continue
+                keep.append(slot)
+            if not keep or step == max_new_tokens - 1:
+                break
+            if len(keep) < len(active):
+                index = torch.tensor(keep, dtype=torch.long, device=self.device)
+                cache.batch_select_indices(index)
+                mask = mask[index]
+                next_position = next_position[index]
+                tokens = tokens[index.cpu()]
+                active = [active[slot] for slot in keep]
+            mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
+            step_ids = tokens.view(-1, 1).to(self.device)
+            logits = self._forward(step_ids, mask, next_position, cache, logits_to_keep=1)[:, -1, :]
+            next_position = next_position + 1
+        texts = []
+        for row in range(rows):
+            text = self.tokenizer.decode(outputs[row], skip_special_tokens=True)
+            texts.append(cut_at_stop(text, stop)[0])
+        return texts, finished, generated
+
+    def _hit_stop(self, tokens: list[int], stop: tuple[str, ...]) -> bool:
+        text = self.tokenizer.decode(tokens, skip_special_tokens=True)
+        return any(token in text for token in stop)
+
+    def _choose(self, logits, active, generators, temperature: float, top_p: float) -> torch.Tensor:
+        """Greedy argmax, or inverse-CDF sampling with one uniform draw per row from
+        that row's own generator (nucleus-truncated when top_p < 1)."""
+        if generators is None:
+            return logits.argmax(dim=-1).cpu()
+        probs = torch.softmax(logits / temperature, dim=-1)
+        if top_p < 1:
+            # Nucleus: sort, keep the smallest prefix whose mass reaches top_p.
+            probs, order = torch.sort(probs, dim=-1, descending=True, stable=True)
+            before = probs.cumsum(dim=-1) - probs
+            probs = probs.masked_fill(before >= top_p, 0.0)
+        else:
+            order = None  # inverse CDF in vocabulary order: exact, and no sort needed
+        cdf = probs.cumsum(dim=-1)
+        uniforms = torch.cat([torch.rand(1, generator=generators[row]) for row in active])
+        targets = (uniforms.to(cdf.device) * cdf[:, -1]).unsqueeze(1)
+        picks = torch.searchsorted(cdf, targets, right=True).clamp(max=cdf.shape[1] - 1)
+        if order is not None:
+            picks = order.gather(1, picks)
+        return picks.view(-1).cpu()
+
+    # ------------------------------------------------------------------ scoring
+
+    def _split_pair(self, prompt: str, continuation: str) -> tuple[list[int], list[int]]:
+        """(context ids, continuation ids): the tokens of prompt+continuation beyond
+        their common prefix with the prompt's own tokens are the ones scored."""
+        prompt_ids = self.encode(prompt)
+        full_ids = self.encode(prompt + continuation)
+        split = common_prefix_length(prompt_ids, full_ids)
+        context, scored = full_ids[:split], full_ids[split:]
+        if not context and scored:
+            bos = self.tokenizer.bos_token_id
+            if bos is None:
+                raise ValueError("cannot score from an empty prompt: the tokenizer has no BOS token")
+            context = [bos]
+        return context, scored
+
+    def score(self, prompts: Sequence[str], continuations: Sequence[str]) -> list[float]:
+        """log p(continuation | prompt) summed over the continuation's tokens."""
+        if len(prompts) != len(continuations):
+            raise ValueError(
+                f"score: {len(prompts)} prompts but {len(continuations)} continuations"
+            )
+        started = time.perf_counter()
+        usage = TokenUsage(calls=1, prompts=len(prompts))
+        pairs = [self._split_pair(p, c) for p, c in zip(prompts, continuations)]
+        totals = [0.0] * len(pairs)
+        work = [i for i, (_, scored) in enumerate(pairs) if scored]
+        for index, (context, scored) in enumerate(pairs):
+            if len(context) + len(scored) > self._max_positions:
+                raise ValueError(
+                    f"score: pair {index} has {len(context) + len(scored)} tokens, more than "
+                    f"the model's {self._max_positions} positions"
+                )
+        lengths = [len(pairs[i][0]) + len(pairs[i][1]) for i in work]
+        with self._precision():
+            for chunk in self._chunks(lengths, 1):
+                members = [work[k] for k in chunk]
+                values = self._score_batch([pairs[i] for i in members])
+                for index, value in zip(members, values):
+                    totals[index] = value
+        usage.prompt_tokens = sum(len(context) for context, _ in pairs)
+        usage.scored_tokens = sum(len(scored) for _, scored in pairs)
+        usage.seconds = time.perf_counter() - started
+        self._account(usage)
+        return totals
+
+    @torch.inference_mode()
+    def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
+        ids, mask, positions = self._left_pad([context + scored for context, scored in pairs])
+        longest = max(len(scored) for _, scored in pairs)
+        logits = self._forward(ids, mask, positions, None, logits_to_keep=longest + 1)
+        values = []
+        for row, (_, scored) in enumerate(pairs):
+            count = len(scored)
+            window = logits[row, longest - count : longest, :]
+            logprobs = torch.log_softmax(window, dim=-1)
+            target = torch.tensor(scored, dtype=torch.long, device=logprobs.device)
+            values.append(float(logprobs.gather(1, target.view(-1, 1)).sum()))
+        return values
+
+    def score_choices(self, prompt: str, options: Sequence[str]) -> list[float]:
+        """Probabilities of ``options`` as continuations of ``prompt``, normalised
+        over the options (e.g. ["True", "False"] -> [p, 1 - p])."""
+        return self.score_choices_batch([prompt], [options])[0]
+
+    def score_choices_batch(
+        self, prompts: Sequence[str], options: Sequence[Sequence[str]]
+    ) -> list[list[float]]:
+        """:meth:`score_choices` for many prompts. When every option of a prompt is
+        one token appended cleanly, one forward pass of the prompt serves them all."""
+        if len(prompts) != len(options):
+            raise ValueError(f"score_choices: {len(prompts)} prompts but {len(options)} option lists")
+        for index, option_list in enumerate(options):
+            if not option_list:
+                raise ValueError(f"score_choices: prompt {index} has no options")
+        results: list[Optional[list[float]]] = [None] * len(prompts)
+        fast: list[tuple[int, list[int], list[int]]] = []
+        slow: list[int] = []
+        for index, (prompt, option_list) in enumerate(zip(prompts, options)):
+            split = [self._split_pair(prompt, option) for option in option_list]
+            contexts = {tuple(context) for context, _ in split}
+            if len(contexts) == 1 and all(len(scored) == 1 for _, scored in split):
+                fast.append((index, split[0][0], [scored[0] for _, scored in split]))
+            else:
+                slow.append(index)
+        if fast:
+            started = time.perf_counter()
+            usage = TokenUsage(calls=1, prompts=len(fast))
+            chunks = self._chunks([len(context) for _, context, _ in fast], 1)
+            for chunk in chunks:
+                batch = [fast[k] for k in chunk]
+                log_rows = self._next_token_logprobs([context for _, context, _ in batch])
+                for (index, _, tokens), row in zip(batch, log_rows):
+                    values = row[torch.tensor(tokens, dtype=torch.long)]
+                    results[index] = torch.softmax(values, dim=0).tolist()
+            usage.prompt_tokens = sum(len(context) for _, context, _ in fast)
+            usage.scored_tokens = sum(len(tokens) for _, _, tokens in fast)
+            usage.seconds = time.perf_counter() - started
+            self._account(usage)
+        if slow:
+            flat_prompts = [prompts[i] for i in slow for _ in options[i]]
+            flat_options = [option for i in slow for option in options[i]]
+            scores = self.score(flat_prompts, flat_options)
+            cursor = 0
+            for index in slow:
+                count = len(options[index])
+                values = torch.tensor(scores[cursor : cursor + count], dtype=torch.float64)
+                results[index] = torch.softmax(values, dim=0).tolist()
+                cursor += count
+        return [list(row) for row in results]  # type: ignore[arg-type]
+
+    def token_logprobs(self, texts: Sequence[str]) -> list[list[tuple[str, int, Optional[float]]]]:
+        """Per text, every token as (text piece, character offset, log p given the
+        tokens before it; None for the first). This is what an OpenAI-style
+        ``echo`` + ``logprobs`` request returns, so the server can offer scoring."""
+        started = time.perf_counter()
+        usage = TokenUsage(calls=1, prompts=len(texts))
+        encoded = []
+        for text in texts:
+            enc = self.tokenizer(text, add_special_tokens=True, return_offsets_mapping=True)
+            encoded.append((list(enc["input_ids"]), [tuple(o) for o in enc["offset_mapping"]]))
+        results: list[list[tuple[str, int, Optional[float]]]] = [[] for _ in texts]
+        work = [i for i, (ids, _) in enumerate(encoded) if ids]
+        for chunk in self._chunks([len(encoded[i][0]) for i in work], 1):
+            members = [work[k] for k in chunk]
+            rows = [encoded[i][0] for i in members]
+            values = self._all_logprobs(rows)
+            for index, ids, row_values in zip(members, rows, values):
+                offsets = encoded[index][1]
+                pieces = []
+                for position in range(len(ids)):
+                    start, end = offsets[position]
+                    piece = texts[index][start:end]
+                    logprob = None if position == 0 else float(row_values[position - 1])
+                    pieces.append((piece, int(start), logprob))
+                results[index] = pieces
+        usage.scored_tokens = sum(len(ids) for ids, _ in encoded)
+        usage.seconds = time.perf_counter() - started
+        self._account(usage)
+        return results
+
+    @torch.inference_mode()
+    def _all_logprobs(self, rows: list[list[int]]) -> list[list[float]]:
+        """log p(token t | tokens < t) for t >= 1 of every row (left padded batch)."""
+        ids, mask, positions = self._left_pad(rows)
+        logits = self._forward(ids, mask, positions, None, logits_to_keep=0)
+        width = ids.shape[1]
+        out = []
+        for row, seq in enumerate(rows):
+            count = len(seq)
+            if count < 2:
+                out.append([])
+                continue
+            window = torch.log_softmax(logits[row, width - count : width - 1, :], dim=-1)
+            target = ids[row, width - count + 1 :].view(-1, 1)
+            out.append(window.gather(1, target).view(-1).tolist())
+        return out
+
+    @torch.inference_mode()
+    def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
+        ids, mask, positions = self._left_pad(contexts)
+        logits = self._forward(ids, mask, positions, None, logits_to_keep=1)[:, -1, :]
+        return list(torch.log_softmax(logits, dim=-1).cpu())

@@ -1,0 +1,192 @@
+"""Training examples: JSONL records -> token ids with a target-only loss mask -> batches.
+
+Prompt and target are tokenized separately and concatenated, so the boundary of the
+loss mask is exact (no BPE merge across it) and the model is trained on the same
+token sequence it will see when generating after the prompt. An EOS token ends every
+target so a tuned model learns to stop after ``Action: X.``.
+
+Batches are planned per epoch from ``(seed, epoch)`` alone, which is what lets a
+resumed run see exactly the same data order as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import torch
+
+from dvvln.agent.prompts import FINETUNE_TASKS, PRETRAIN_TASKS, TASKS, VERIFIER_TASKS
+from dvvln.env.errors import DataFormatError
+
+IGNORE_INDEX = -100
+
+STAGES: dict[str, tuple[str, ...]] = {
+    "pretrain": PRETRAIN_TASKS,
+    "finetune": FINETUNE_TASKS,
+    "verifier": VERIFIER_TASKS,
+    "all": TASKS,
+}
+"""Which record tasks a training stage uses (paper: pretrain on Pred/VM/Act, then
+finetune on the full CoT; the verifier stage is an explicit extension)."""
+
+
+def tasks_for(stage: str, tasks: Optional[Sequence[str]] = None) -> tuple[str, ...]:
+    """Explicit ``tasks`` win over the stage's default list."""
+    if tasks:
+        unknown = [t for t in tasks if t not in TASKS]
+        if unknown:
+            raise ValueError(f"unknown tasks {unknown}: expected some of {list(TASKS)}")
+        return tuple(tasks)
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}: expected one of {sorted(STAGES)}")
+    return STAGES[stage]
+
+
+def read_records(path: Path | str, tasks: Optional[Iterable[str]] = None, limit: Optional[int] = None) -> list[dict]:
+    """Read training JSONL, validating each record; keep only the given tasks."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training file {path} does not exist")
+    wanted = set(tasks) if tasks is not None else None
+    records: list[dict] = []
+    with path.open(encoding="utf-8") as handle:
+        for line_no, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as error:
+                raise DataFormatError(f"not valid JSON ({error.msg})", file=path, record=f"line {line_no}") from error
+            if not isinstance(record, dict):
+                raise DataFormatError("expected a JSON object", file=path, record=f"line {line_no}")
+            for key in ("task", "prompt", "target"):
+                value = record.get(key)
+                if not isinstance(value, str) or (key != "target" and not value):
+                    raise DataFormatError(
+                        "missing or not a non-empty string", file=path, record=f"line {line_no}", field=key
+                    )
+            if not record["target"].strip():
+                raise DataFormatError("target is empty", file=path, record=f"line {line_no}", field="target")
+            if wanted is not None and record["task"] not in wanted:
+                continue
+            record["_line"] = line_no
+            records.append(record)
+            if limit is not None and len(records) >= limit:
+                break
+    return records
+
+
+@dataclass
+class Example:
+    input_ids: list[int]
+    prompt_len: int
+    task: str
+
+    def __len__(self) -> int:
+        return len(self.input_ids)
+
+    @property
+    def target_len(self) -> int:
+        return len(self.input_ids) - self.prompt_len
+
+
+def tokenize_records(
+    records: Sequence[dict],
+    tokenizer,
+    max_length: int = 1024,
+    add_eos: bool = True,
+    source: str = "records",
+) -> tuple[list[Example], int]:
+    """Token ids per record; prompts longer than the budget are cut from the left
+    (the instruction and the cue stay at the right end). Returns (examples, truncated)."""
+    if not records:
+        return [], 0
+    prompt_ids = tokenizer([r["prompt"] for r in records], add_special_tokens=True)["input_ids"]
+    target_ids = tokenizer([r["target"] for r in records], add_special_tokens=False)["input_ids"]
+    eos = tokenizer.eos_token_id
+    if add_eos and eos is None:
+        raise ValueError("tokenizer has no EOS token; pass add_eos=False")
+    examples = []
+    truncated = 0
+    for record, prompt, target in zip(records, prompt_ids, target_ids):
+        target = list(target) + ([eos] if add_eos else [])
+        if len(target) >= max_length:
+            raise DataFormatError(
+                f"target has {len(target)} tokens, max_length is {max_length}",
+                file=source, record=f"line {record.get('_line', '?')}", field="target",
+            )
+        room = max_length - len(target)
+        if len(prompt) > room:
+            prompt = prompt[-room:]
+            truncated += 1
+        examples.append(Example(list(prompt) + target, len(prompt), record["task"]))
+    return examples, truncated
+
+
+def plan_batches(
+    lengths: Sequence[int],
+    seed: int,
+    epoch: int,
+    batching: str = "bucket",
+    batch_tokens: int = 4096,
+    batch_size: int = 8,
+    max_batch_size: int = 64,
+    pool_batches: int = 50,
+) -> list[list[int]]:
+    """Index batches for one epoch, a pure function of (lengths, seed, epoch, settings).
+
+    ``bucket``: shuffle, cut into pools of about ``pool_batches`` batches, sort each
+    pool by length and pack batches whose padded size (rows x longest) stays within
+    ``batch_tokens``; then shuffle the batch order. Little padding, still random.
+    ``random``: shuffled fixed-size batches (the naive baseline).
+    """
+    n = len(lengths)
+    if n == 0:
+        return []
+    rng = random.Random(f"{seed}:{epoch}")
+    order = list(range(n))
+    rng.shuffle(order)
+    if batching == "random":
+        return [order[i : i + batch_size] for i in range(0, n, batch_size)]
+    if batching != "bucket":
+        raise ValueError(f"unknown batching {batching!r}: expected bucket or random")
+    if max(lengths) > batch_tokens:
+        raise ValueError(
+            f"batch_tokens={batch_tokens} is smaller than the longest example ({max(lengths)} tokens)"
+        )
+    mean = sum(lengths) / n
+    pool_size = max(1, int(pool_batches * max(1.0, batch_tokens / mean)))
+    batches: list[list[int]] = []
+    for start in range(0, n, pool_size):
+        pool = sorted(order[start : start + pool_size], key=lambda i: lengths[i])
+        current: list[int] = []
+        longest = 0
+        for index in pool:
+            new_longest = max(longest, lengths[index])
+            if current and (new_longest * (len(current) + 1) > batch_tokens or len(current) >= max_batch_size):
+                batches.append(current)
+                current, new_longest = [], lengths[index]
+            current.append(index)
+            longest = new_longest
+        if current:
+            batches.append(current)
+    rng.shuffle(batches)
+    return batches
+
+
+def collate(examples: Sequence[Example], pad_id: int) -> dict[str, torch.Tensor]:
+    """Right-padded ids, attention mask, and labels that are IGNORE_INDEX outside targets."""
+    longest = max(len(e) for e in examples)
+    ids = torch.full((len(examples), longest), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(examples), longest), dtype=torch.long)
+    labels = torch.full((len(examples), longest), IGNORE_INDEX, dtype=torch.long)
+    for row, example in enumerate(examples):
+        length = len(example)
+        ids[row, :length] = torch.tensor(example.input_ids, dtype=torch.long)
+        mask[row, :length] = 1
+        labels[row, example.prompt_len : length] = torch.tensor(example.input_ids[example.prompt_len :], dtype=torch.long)
+    return {"input_ids": ids, "attention_mask": mask, "labels": labels}

@@ -1,0 +1,79 @@
+"""Step accuracy of a tuned model on held-out teacher-forced steps.
+
+The model generates its own CoT greedily and the action letter is read from what it
+wrote; scoring a letter directly after "Output:" would under-report a CoT-trained
+model (DESIGN.md 7). Baselines computed from the same records put the number in
+context: chance (1 / options) and the rule "go forward (else the first move), stopping
+at the last step" (it knows when to stop, so it is an optimistic bar).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Optional, Sequence
+
+from dvvln.llm.base import LLMBackend
+
+_ACTION = re.compile(r"Action:\s*([A-Z]{1,2})\b")
+
+
+def parse_action(text: str) -> Optional[str]:
+    """The letter after the first ``Action:``; None when the output has no action."""
+    match = _ACTION.search(text)
+    return match.group(1) if match else None
+
+
+def forward_rule(record: dict) -> str:
+    """Baseline letter: stop at the last step, else the first "go forward" option, else B."""
+    if record["gt_letter"] == "A":
+        return "A"
+    directions = record.get("directions") or []
+    for index, direction in enumerate(directions):
+        if direction == "go forward":
+            return _letter(index)
+    return "B" if len(directions) != 1 else "A"
+
+
+def _letter(index: int) -> str:
+    from dvvln.env.observations import option_letter
+
+    return option_letter(index)
+
+
+def step_accuracy(
+    backend: LLMBackend,
+    records: Sequence[dict],
+    max_new_tokens: int = 40,
+    batch_size: int = 32,
+) -> dict:
+    """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``)."""
+    usable = [r for r in records if r.get("task") in ("cot", "act") and r.get("gt_letter")]
+    if not usable:
+        raise ValueError("no cot/act records with gt_letter to evaluate")
+    outputs: list[str] = []
+    for start in range(0, len(usable), batch_size):
+        chunk = usable[start : start + batch_size]
+        texts = backend.generate([r["prompt"] for r in chunk], n=1, temperature=0.0,
+                                 max_new_tokens=max_new_tokens, stop=("\n",))
+        outputs.extend(t[0] if t else "" for t in texts)
+    correct = parsed = stop_total = stop_correct = 0
+    for record, text in zip(usable, outputs):
+        letter = parse_action(text)
+        parsed += letter is not None
+        correct += letter == record["gt_letter"]
+        if record["gt_letter"] == "A":
+            stop_total += 1
+            stop_correct += letter == "A"
+    n = len(usable)
+    chance = sum(1.0 / max(1, int(r.get("n_options", 1))) for r in usable) / n
+    forward = sum(forward_rule(r) == r["gt_letter"] for r in usable) / n
+    return {
+        "steps": n,
+        "accuracy": correct / n,
+        "parsed": parsed / n,
+        "stop_recall": stop_correct / stop_total if stop_total else None,
+        "chance": chance,
+        "forward_with_oracle_stop": forward,
+        "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
+                     for r, t in list(zip(usable, outputs))[:5]],
+    }

@@ -1,0 +1,345 @@
+"""Step-wise navigational CoT labels along expert trajectories (paper, section III-C).
+
+For every episode the reference path is replayed (teacher forcing). At step t the
+agent stands at ``path[t]`` facing the direction it arrived from (the episode's start
+heading at t = 0); the env layer renders the lettered observation there. Labels:
+
+- Action = View match = the letter of the option leading to ``path[t+1]``; "A" (stop)
+  at the last step.
+- Prediction = the instruction entity that best matches the next ground-truth view
+  (the caption of the view toward ``path[t+1]``; at the last step the view straight
+  ahead at the goal).
+
+From one step come records for the three pretraining tasks (pred, vm, act), the full
+CoT (cot) and, as an explicit option that the paper does not use, verifier training
+records (tfv: True for the ground-truth candidate, False for wrong ones; mev: recover
+a masked entity given the ground-truth action).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import tempfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, Optional, Sequence
+
+from dvvln.agent import prompts
+from dvvln.env.datasets import Episode
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import Observation, ObservationBuilder
+from dvvln.train.entities import EntityExtractor, occurs_in
+from dvvln.train.matching import EntityMatcher, ViewRef, pick_entity
+
+NAVIGATION_TASKS = ("pred", "vm", "act", "cot")
+
+
+@dataclass
+class LabelConfig:
+    """What to write. Paper-faithful default: the four navigation tasks, no verifiers."""
+
+    tasks: tuple[str, ...] = NAVIGATION_TASKS
+    verifier: bool = False
+    tfv_negatives: int = 1
+    mev_entities: int = 1
+    in_context_example: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [t for t in self.tasks if t not in NAVIGATION_TASKS]
+        if unknown:
+            raise ValueError(f"unknown label tasks {unknown}: expected some of {NAVIGATION_TASKS}")
+        if self.tfv_negatives < 0 or self.mev_entities < 0:
+            raise ValueError("tfv_negatives and mev_entities must be >= 0")
+
+
+@dataclass
+class StepLabel:
+    """One teacher-forced step with its ground truth."""
+
+    episode: Episode
+    step: int
+    observation: Observation
+    history: list[str]
+    gt_letter: str
+    next_view: ViewRef
+    entities: list[str]
+    landmark: str = ""
+    landmark_source: str = ""
+
+    @property
+    def option_texts(self) -> list[str]:
+        return [o.text for o in self.observation.options]
+
+    @property
+    def is_last(self) -> bool:
+        return self.gt_letter == "A"
+
+    @property
+    def progress(self) -> float:
+        steps = len(self.episode.reference_path) - 1
+        return self.step / steps if steps > 0 else 1.0
+
+
+@dataclass
+class LabelStats:
+    episodes: int = 0
+    skipped_episodes: int = 0
+    steps: int = 0
+    records: Counter = field(default_factory=Counter)
+    landmark_sources: Counter = field(default_factory=Counter)
+    missing_captions: int = 0
+    skip_reasons: Counter = field(default_factory=Counter)
+
+    def as_dict(self) -> dict:
+        return {
+            "episodes": self.episodes,
+            "skipped_episodes": self.skipped_episodes,
+            "steps": self.steps,
+            "records": dict(self.records),
+            "landmark_sources": dict(self.landmark_sources),
+            "missing_captions": self.missing_captions,
+            "skip_reasons": dict(self.skip_reasons),
+        }
+
+
+class TrajectoryError(ValueError):
+    """A reference path that cannot be replayed on the graph; ``reason`` is a short key."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def replay_episode(episode: Episode, graphs: GraphStore, builder: ObservationBuilder) -> list[tuple[Observation, str, list[str], ViewRef]]:
+    """Observation, ground-truth letter, history and next view at every reference step."""
+    graph = graphs.get(episode.scan)
+    path = list(episode.reference_path)
+    if not path:
+        raise TrajectoryError(f"episode {episode.episode_id}: empty reference path", "empty_path")
+    if path[0] != episode.start_viewpoint:
+        raise TrajectoryError(
+            f"episode {episode.episode_id}: reference path does not start at the start viewpoint", "bad_start"
+        )
+    heading = float(episode.start_heading)
+    history: list[str] = []
+    steps = []
+    for t, viewpoint in enumerate(path):
+        if viewpoint not in graph:
+            raise TrajectoryError(
+                f"episode {episode.episode_id}: viewpoint {viewpoint} (step {t}) not in scan {episode.scan}",
+                "unknown_viewpoint",
+            )
+        observation = builder.observe(graph, viewpoint, heading)
+        if t + 1 < len(path):
+            option = observation.option_for_viewpoint(path[t + 1])
+            if option is None:
+                raise TrajectoryError(
+                    f"episode {episode.episode_id}: step {t} -> {path[t + 1]} is not a navigable neighbour of {viewpoint}",
+                    "not_neighbour",
+                )
+            view = ViewRef(episode.scan, viewpoint, option.heading, option.elevation,
+                           None if option.caption_missing else option.caption)
+            steps.append((observation, option.letter, list(history), view))
+            history.append(option.action_text)
+            heading = option.heading
+        else:
+            caption = builder.captions.caption(episode.scan, viewpoint, heading, 0.0)
+            view = ViewRef(episode.scan, viewpoint, heading, 0.0, caption)
+            steps.append((observation, "A", list(history), view))
+    return steps
+
+
+def _caption_entities(extractor: EntityExtractor, captions: Sequence[Optional[str]]) -> list[list[str]]:
+    texts = [c or "" for c in captions]
+    return extractor.extract(texts) if texts else []
+
+
+class LabelBuilder:
+    """Turns episodes into step labels and JSONL records."""
+
+    def __init__(
+        self,
+        graphs: GraphStore,
+        observations: ObservationBuilder,
+        extractor: EntityExtractor,
+        matcher: EntityMatcher,
+        config: Optional[LabelConfig] = None,
+        chunk_episodes: int = 256,
+    ):
+        self.graphs = graphs
+        self.observations = observations
+        self.extractor = extractor
+        self.matcher = matcher
+        self.config = config or LabelConfig()
+        self.chunk_episodes = chunk_episodes
+        self.stats = LabelStats()
+
+    # -- labels ---------------------------------------------------------------
+    def label_steps(self, episodes: Sequence[Episode]) -> list[StepLabel]:
+        """Ground truth for every step of a batch of episodes (one extractor and one
+        matcher call for the whole batch)."""
+        entity_lists = self.extractor.extract([e.instruction for e in episodes])
+        steps: list[StepLabel] = []
+        for episode, entities in zip(episodes, entity_lists):
+            try:
+                replay = replay_episode(episode, self.graphs, self.observations)
+            except TrajectoryError as error:
+                self.stats.skipped_episodes += 1
+                self.stats.skip_reasons[error.reason] += 1
+                continue
+            self.stats.episodes += 1
+            for t, (observation, letter, history, view) in enumerate(replay):
+                self.stats.missing_captions += observation.missing_captions
+                steps.append(StepLabel(episode, t, observation, history, letter, view, list(entities)))
+        with_entities = [s for s in steps if s.entities]
+        scores = self.matcher.scores([(s.entities, s.next_view) for s in with_entities])
+        for step, values in zip(with_entities, scores):
+            step.landmark = step.entities[pick_entity(step.entities, values, step.progress)]
+            step.landmark_source = "instruction"
+        # No landmark in the instruction ("turn around and wait"): fall back to a phrase
+        # of the next view's own caption, flagged in the record metadata.
+        orphans = [s for s in steps if not s.entities]
+        if orphans:
+            caption_entities = _caption_entities(self.extractor, [s.next_view.caption for s in orphans])
+            for step, found in zip(orphans, caption_entities):
+                if found:
+                    step.landmark, step.landmark_source = found[0], "caption"
+                else:
+                    step.landmark, step.landmark_source = "the goal" if step.is_last else "the next room", "default"
+        for step in steps:
+            self.stats.landmark_sources[step.landmark_source] += 1
+        self.stats.steps += len(steps)
+        return steps
+
+    # -- records --------------------------------------------------------------
+    def _base(self, step: StepLabel, task: str) -> dict:
+        episode = step.episode
+        return {
+            "task": task,
+            "episode_id": episode.episode_id,
+            "step": step.step,
+            "dataset": episode.dataset,
+            "scan": episode.scan,
+            "viewpoint": step.observation.viewpoint,
+            "gt_letter": step.gt_letter,
+            "landmark": step.landmark,
+            "landmark_source": step.landmark_source,
+            "n_options": len(step.observation.options),
+            "directions": [o.direction for o in step.observation.options],
+        }
+
+    def navigation_records(self, step: StepLabel) -> list[dict]:
+        records = []
+        for task in self.config.tasks:
+            record = self._base(step, task)
+            record["prompt"] = prompts.build_task_prompt(
+                task, step.episode.instruction, step.option_texts, step.history,
+                in_context_example=self.config.in_context_example and task == "cot",
+            )
+            record["target"] = prompts.task_target(task, step.landmark, step.gt_letter)
+            records.append(record)
+        return records
+
+    def verifier_records(self, steps: Sequence[StepLabel]) -> list[dict]:
+        """TFV and MEV records for a batch of steps (explicit option, off by default)."""
+        config = self.config
+        plans = []
+        queries = []
+        for step in steps:
+            rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}")
+            wrong = [o for o in step.observation.options if o.letter != step.gt_letter]
+            negatives = rng.sample(wrong, min(config.tfv_negatives, len(wrong)))
+            masked = [e for e in step.entities if occurs_in(e, step.episode.instruction)]
+            masked = rng.sample(masked, min(config.mev_entities, len(masked)))
+            plans.append((step, negatives, masked))
+            for option in negatives:
+                view = ViewRef(step.episode.scan, step.observation.viewpoint, option.heading, option.elevation,
+                               None if option.caption_missing or option.is_stop else option.caption)
+                queries.append((step.entities, view))
+        # A wrong candidate's Prediction is what a model would say for that view: the
+        # instruction entity best matching the wrong option's caption.
+        with_entities = [q for q in queries if q[0]]
+        scores = iter(self.matcher.scores(with_entities))
+        records = []
+        for step, negatives, masked in plans:
+            positive = self._base(step, "tfv")
+            candidate = prompts.cot_target(step.landmark, step.gt_letter).strip()
+            positive.update(
+                candidate_letter=step.gt_letter, label=True,
+                prompt=prompts.build_tfv_prompt(step.episode.instruction, step.option_texts, step.history, candidate),
+                target=prompts.tfv_target(True),
+            )
+            records.append(positive)
+            for option in negatives:
+                if step.entities:
+                    values = next(scores)
+                    landmark = step.entities[pick_entity(step.entities, values, step.progress)]
+                else:
+                    landmark = step.landmark
+                negative = self._base(step, "tfv")
+                candidate = prompts.cot_target(landmark, option.letter).strip()
+                negative.update(
+                    candidate_letter=option.letter, label=False,
+                    prompt=prompts.build_tfv_prompt(step.episode.instruction, step.option_texts, step.history, candidate),
+                    target=prompts.tfv_target(False),
+                )
+                records.append(negative)
+            gt_option = step.observation.option(step.gt_letter)
+            assert gt_option is not None
+            for entity in masked:
+                record = self._base(step, "mev")
+                record.update(
+                    masked_entity=entity, candidate_letter=step.gt_letter,
+                    prompt=prompts.build_mev_prompt(
+                        prompts.mask_entity(step.episode.instruction, entity), step.option_texts,
+                        step.history, gt_option.text,
+                    ),
+                    target=prompts.mev_target(entity),
+                )
+                records.append(record)
+        return records
+
+    def records(self, episodes: Iterable[Episode]) -> Iterator[dict]:
+        """All records, episode chunk by chunk (bounded memory on 14k-episode splits)."""
+        chunk: list[Episode] = []
+        for episode in episodes:
+            chunk.append(episode)
+            if len(chunk) >= self.chunk_episodes:
+                yield from self._chunk_records(chunk)
+                chunk = []
+        if chunk:
+            yield from self._chunk_records(chunk)
+
+    def _chunk_records(self, episodes: Sequence[Episode]) -> Iterator[dict]:
+        steps = self.label_steps(episodes)
+        out = []
+        for step in steps:
+            out.extend(self.navigation_records(step))
+        if self.config.verifier:
+            out.extend(self.verifier_records(steps))
+        for record in out:
+            self.stats.records[record["task"]] += 1
+        yield from out
+
+
+def write_jsonl(records: Iterable[dict], path: Path | str) -> int:
+    """Write records atomically (temp file in the same folder, then os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    count = 0
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            for record in records:
+                handle.write(json.dumps(record, ensure_ascii=False) + "\n")
+                count += 1
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return count

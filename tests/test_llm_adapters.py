@@ -1,0 +1,131 @@
+"""The shared model/adapter loader: safetensors only, normbias and LoRA round trips."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from dvvln.llm.adapters import (
+    ModelLoadError,
+    apply_normbias,
+    load_causal_lm,
+    mark_normbias_trainable,
+    normbias_parameter_names,
+    read_adapter_config,
+    save_lora_adapter,
+    save_normbias_adapter,
+)
+from dvvln.llm.hf import HFBackend
+from dvvln.llm.tiny import build_tiny_llama
+
+TEXT = ["Walk past the kitchen and stop.", "Action: C."]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=1)
+
+
+def logits_of(model, tokenizer):
+    batch = tokenizer(TEXT, return_tensors="pt", padding=True)
+    with torch.no_grad():
+        return model(**batch).logits
+
+
+def test_refuses_pickle_checkpoints(tmp_path, tiny_dir):
+    pickled = tmp_path / "pickled"
+    pickled.mkdir()
+    (pickled / "config.json").write_text((tiny_dir / "config.json").read_text())
+    torch.save({"w": torch.zeros(1)}, pickled / "pytorch_model.bin")
+    with pytest.raises(ModelLoadError, match="pickle"):
+        load_causal_lm(pickled)
+    with pytest.raises(ModelLoadError, match="pickle"):
+        load_causal_lm(pickled / "pytorch_model.bin")
+    with pytest.raises(ModelLoadError, match="no such file"):
+        load_causal_lm(tmp_path / "missing")
+
+
+def test_apply_normbias_keeps_outputs_and_counts(tiny_dir):
+    model, tokenizer = load_causal_lm(tiny_dir)
+    before = logits_of(model, tokenizer)
+    added = apply_normbias(model)
+    config = model.config
+    assert config.attention_bias and config.mlp_bias
+    hidden, layers = config.hidden_size, config.num_hidden_layers
+    kv = config.num_key_value_heads * (hidden // config.num_attention_heads)
+    per_layer = hidden + 2 * kv + hidden + 2 * config.intermediate_size + hidden
+    assert added == layers * per_layer
+    assert torch.allclose(logits_of(model, tokenizer), before)
+    trainable = mark_normbias_trainable(model)
+    norms = (2 * layers + 1) * hidden
+    assert trainable == added + norms
+    assert all(p.requires_grad == (n in set(normbias_parameter_names(model))) for n, p in model.named_parameters())
+
+
+def test_normbias_round_trip_identical_logits(tmp_path, tiny_dir):
+    model, tokenizer = load_causal_lm(tiny_dir)
+    apply_normbias(model)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if name in set(normbias_parameter_names(model)):
+                param.add_(torch.randn(param.shape, generator=generator) * 0.1)
+    expected = logits_of(model, tokenizer)
+    out = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir), extra={"steps": 3})
+    config = read_adapter_config(out)
+    assert config["method"] == "normbias" and config["steps"] == 3
+    loaded, tok = load_causal_lm(None, adapter=out)  # base model taken from the adapter
+    assert torch.equal(logits_of(loaded, tok), expected)
+    backend = HFBackend(None, adapter=out, device="cpu", dtype="fp32", autocast=False)
+    assert backend.info()["adapter_method"] == "normbias"
+    reference = HFBackend.from_model(model, tokenizer)
+    assert backend.score(TEXT, [" go", " up"]) == pytest.approx(reference.score(TEXT, [" go", " up"]), abs=1e-5)
+
+
+def test_normbias_errors_name_file_and_tensor(tmp_path, tiny_dir):
+    from safetensors.torch import save_file
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "adapter_config.json").write_text(json.dumps({"method": "normbias", "base_model": str(tiny_dir)}))
+    save_file({"model.layers.0.nonexistent.bias": torch.zeros(3)}, str(bad / "adapter.safetensors"))
+    with pytest.raises(ModelLoadError, match=r"adapter\.safetensors.*nonexistent"):
+        load_causal_lm(None, adapter=bad)
+    save_file({"model.layers.0.self_attn.q_proj.bias": torch.zeros(5)}, str(bad / "adapter.safetensors"))
+    with pytest.raises(ModelLoadError, match="shape"):
+        load_causal_lm(None, adapter=bad)
+    (bad / "adapter_config.json").write_text(json.dumps({"method": "prefix"}))
+    with pytest.raises(ModelLoadError, match="'method'"):
+        load_causal_lm(tiny_dir, adapter=bad)
+    (bad / "adapter_config.json").write_text("{not json")
+    with pytest.raises(ModelLoadError, match="invalid JSON"):
+        load_causal_lm(tiny_dir, adapter=bad)
+
+
+def test_lora_round_trip(tmp_path, tiny_dir):
+    from peft import LoraConfig, get_peft_model
+
+    model, tokenizer = load_causal_lm(tiny_dir)
+    peft_model = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"]))
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, param in peft_model.named_parameters():
+            if "lora_B" in name:
+                param.copy_(torch.randn(param.shape, generator=generator) * 0.2)
+    peft_model.eval()
+    expected = logits_of(peft_model, tokenizer)
+    out = save_lora_adapter(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
+    assert read_adapter_config(out)["method"] == "lora"
+    merged, tok = load_causal_lm(None, adapter=out)
+    assert torch.allclose(logits_of(merged, tok), expected, atol=1e-5)
+    assert not torch.allclose(expected, logits_of(*load_causal_lm(tiny_dir)), atol=1e-3)

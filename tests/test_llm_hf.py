@@ -1,0 +1,212 @@
+"""HFBackend on a tiny random Llama: sampling, batching, stop strings, scoring."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dvvln.llm.base import LLMBackend
+from dvvln.llm.hf import HFBackend, common_prefix_length
+from dvvln.llm.tiny import build_tiny_llama
+
+PROMPTS = [
+    "Walk past the kitchen and stop at the bottom of the stairs.",
+    "Action:",
+    "Is this the correct next step? Answer True or False. Answer:",
+    "Go",
+]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread (and do not fight other jobs)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+
+
+@pytest.fixture(scope="module")
+def backend(tiny_dir):
+    return HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, batch_size=4)
+
+
+def manual_logprob(model, tokenizer, prompt: str, continuation: str) -> float:
+    """Reference: one unpadded forward pass over prompt+continuation."""
+    prompt_ids = tokenizer(prompt)["input_ids"]
+    full_ids = tokenizer(prompt + continuation)["input_ids"]
+    split = common_prefix_length(prompt_ids, full_ids)
+    with torch.no_grad():
+        logits = model(input_ids=torch.tensor([full_ids])).logits[0].double()
+    logprobs = torch.log_softmax(logits, dim=-1)
+    return float(sum(logprobs[t - 1, full_ids[t]] for t in range(split, len(full_ids))))
+
+
+def test_implements_protocol(backend):
+    assert isinstance(backend, LLMBackend)
+
+
+def test_greedy_batched_equals_unbatched(backend):
+    batched = backend.generate(PROMPTS, max_new_tokens=12)
+    single = [backend.generate([p], max_new_tokens=12)[0] for p in PROMPTS]
+    assert batched == single
+    assert all(len(row) == 1 and row[0] for row in batched)
+
+
+def test_greedy_n_copies(backend):
+    out = backend.generate(PROMPTS[:2], n=3, max_new_tokens=6)
+    assert [len(row) for row in out] == [3, 3]
+    assert all(len(set(row)) == 1 for row in out)
+
+
+def test_sampling_reproducible_and_batch_independent(backend):
+    first = backend.generate(PROMPTS, n=3, temperature=1.0, max_new_tokens=8, seed=7)
+    again = backend.generate(PROMPTS, n=3, temperature=1.0, max_new_tokens=8, seed=7)
+    assert first == again
+    assert [len(row) for row in first] == [3] * len(PROMPTS)
+    reversed_batch = backend.generate(PROMPTS[::-1], n=3, temperature=1.0, max_new_tokens=8, seed=7)
+    assert reversed_batch[::-1] == first
+    alone = backend.generate([PROMPTS[2]], n=3, temperature=1.0, max_new_tokens=8, seed=7)
+    assert alone[0] == first[2]
+    other_seed = backend.generate(PROMPTS, n=3, temperature=1.0, max_new_tokens=8, seed=8)
+    assert other_seed != first
+    # samples of one prompt differ from each other (independent streams)
+    assert any(len(set(row)) > 1 for row in first)
+
+
+def test_top_p_tiny_keeps_only_the_most_likely_token(backend):
+    greedy = backend.generate(PROMPTS, max_new_tokens=6)
+    nucleus = backend.generate(PROMPTS, n=2, temperature=1.0, top_p=1e-6, max_new_tokens=6, seed=3)
+    assert nucleus == [row * 2 for row in greedy]
+
+
+def test_stop_strings_cut_and_stop_early(backend):
+    full = backend.generate([PROMPTS[0]], max_new_tokens=16)[0][0]
+    assert len(full) > 6
+    stop = full[4:6]
+    cut = backend.generate([PROMPTS[0]], max_new_tokens=16, stop=[stop])[0][0]
+    assert cut == full[: full.find(stop)]
+    assert stop not in cut
+    assert backend.last_usage.generated_tokens < 16
+
+
+def test_max_new_tokens_zero_and_validation(backend):
+    assert backend.generate(PROMPTS[:2], n=2, max_new_tokens=0) == [["", ""], ["", ""]]
+    with pytest.raises(ValueError, match="n must be"):
+        backend.generate(PROMPTS, n=0)
+    with pytest.raises(ValueError, match="top_p"):
+        backend.generate(PROMPTS, top_p=0.0)
+    with pytest.raises(TypeError):
+        backend.generate("one string")
+
+
+def test_score_matches_manual_computation(backend):
+    continuations = [" the stairs", " C.", " True", "ward to the door"]
+    got = backend.score(PROMPTS, continuations)
+    for prompt, continuation, value in zip(PROMPTS, continuations, got):
+        expected = manual_logprob(backend.model, backend.tokenizer, prompt, continuation)
+        assert value == pytest.approx(expected, abs=1e-4)
+    assert backend.score(["Go"], [""]) == [0.0]
+
+
+def test_score_tokenization_boundary(backend):
+    # The prompt ends in a space that merges with the continuation's first word.
+    prompt, continuation = "Answer: ", "True"
+    ids_prompt = backend.tokenizer(prompt)["input_ids"]
+    ids_full = backend.tokenizer(prompt + continuation)["input_ids"]
+    assert ids_full[: len(ids_prompt)] != ids_prompt
+    value = backend.score([prompt], [continuation])[0]
+    assert value == pytest.approx(manual_logprob(backend.model, backend.tokenizer, prompt, continuation), abs=1e-4)
+
+
+def test_score_batch_independent(backend):
+    alone = backend.score([PROMPTS[0]], [" the stairs"])[0]
+    mixed = backend.score([PROMPTS[3], PROMPTS[0], PROMPTS[1]], [" forward", " the stairs", " B"])[1]
+    assert mixed == pytest.approx(alone, abs=1e-4)
+
+
+def test_score_choices_fast_and_slow_paths_agree(backend):
+    prompt = PROMPTS[2]
+    options = [" True", " False"]
+    probs = backend.score_choices(prompt, options)
+    assert sum(probs) == pytest.approx(1.0)
+    logps = backend.score([prompt, prompt], options)
+    expected = torch.softmax(torch.tensor(logps, dtype=torch.float64), 0).tolist()
+    assert probs == pytest.approx(expected, abs=1e-4)
+    multi = backend.score_choices(prompt, [" True story", " False"])  # multi-token: slow path
+    logps = backend.score([prompt, prompt], [" True story", " False"])
+    assert multi == pytest.approx(torch.softmax(torch.tensor(logps, dtype=torch.float64), 0).tolist(), abs=1e-6)
+
+
+def test_usage_accounting(backend):
+    before = backend.usage.calls
+    backend.generate(PROMPTS[:2], n=2, temperature=1.0, max_new_tokens=5, seed=1)
+    usage = backend.last_usage
+    assert usage.calls == 1 and usage.prompts == 2
+    assert usage.prompt_tokens == sum(len(backend.encode(p)) for p in PROMPTS[:2])
+    assert 2 <= usage.generated_tokens <= 2 * 2 * 5
+    backend.score(PROMPTS[:1], [" the stairs"])
+    assert backend.last_usage.scored_tokens >= 2
+    assert backend.usage.calls == before + 2
+
+
+def test_small_batch_size_and_token_budget_give_same_results(tiny_dir, backend):
+    small = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, batch_size=1, max_batch_tokens=8)
+    assert small.generate(PROMPTS, n=2, temperature=0.9, max_new_tokens=6, seed=5) == backend.generate(
+        PROMPTS, n=2, temperature=0.9, max_new_tokens=6, seed=5
+    )
+    assert small.score(PROMPTS, [" a"] * 4) == pytest.approx(backend.score(PROMPTS, [" a"] * 4), abs=1e-4)
+
+
+def test_from_model_and_bf16_autocast(backend):
+    wrapped = HFBackend.from_model(backend.model, backend.tokenizer, autocast=True)
+    out = wrapped.generate(PROMPTS[:2], max_new_tokens=4)
+    assert [len(row) for row in out] == [1, 1]
+    approx = wrapped.score(PROMPTS[:1], [" the stairs"])[0]
+    exact = backend.score(PROMPTS[:1], [" the stairs"])[0]
+    assert approx == pytest.approx(exact, rel=0.1, abs=0.5)
+
+
+def test_prompt_too_long_is_rejected(backend):
+    with pytest.raises(ValueError, match="prompt 0"):
+        backend.generate(["word " * 3000], max_new_tokens=4)
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu(tiny_dir, backend):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    gpu = HFBackend(tiny_dir, device="cuda", dtype="fp32", autocast=False, batch_size=4)
+    assert gpu.info()["device"].startswith("cuda")
+    assert gpu.score(PROMPTS, [" a"] * 4) == pytest.approx(backend.score(PROMPTS, [" a"] * 4), abs=1e-3)
+    first = gpu.generate(PROMPTS, n=2, temperature=1.0, max_new_tokens=6, seed=1)
+    assert first == gpu.generate(PROMPTS, n=2, temperature=1.0, max_new_tokens=6, seed=1)
+    bf16 = HFBackend(tiny_dir, device="cuda", dtype="bf16", batch_size=4)
+    assert [len(row) for row in bf16.generate(PROMPTS, n=3, temperature=1.0, max_new_tokens=4)] == [3] * 4
+
+
+def test_sampling_frequencies_follow_the_model(backend):
+    """First-token samples match softmax(logits / T): the five most likely first
+    tokens appear with their model probability (within 4 standard errors)."""
+    from collections import Counter
+
+    prompt, temperature, draws = PROMPTS[1], 0.7, 800
+    ids = torch.tensor([backend.encode(prompt)])
+    with torch.no_grad():
+        probs = torch.softmax(backend.model(input_ids=ids).logits[0, -1].double() / temperature, dim=-1)
+    expected = Counter()
+    eos = backend.tokenizer.eos_token_id
+    for token, p in enumerate(probs.tolist()):
+        expected["" if token == eos else backend.tokenizer.decode([token], skip_special_tokens=True)] += p
+    texts = backend.generate([prompt], n=draws, temperature=temperature, max_new_tokens=1, seed=0)[0]
+    seen = Counter(texts)
+    top = sorted(expected, key=expected.get, reverse=True)[:5]
+    assert expected[top[0]] > 0.05
+    for text in top:
+        p = expected[text]
+        assert abs(seen[text] / draws - p) < 4 * (p * (1 - p) / draws) ** 0.5 + 1e-3, (text, p, seen[text])

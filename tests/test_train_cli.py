@@ -1,0 +1,76 @@
+"""`dvvln labels` and `dvvln train` end to end on a hand-built world and a tiny model."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+from dvvln.cli.train import register
+from dvvln.llm.tiny import build_tiny_llama
+
+from tests.test_train_labels import caption_world  # noqa: F401  (fixture)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread; on a shared CPU extra OpenMP threads spin."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture
+def app() -> typer.Typer:
+    app = typer.Typer()
+    register(app)
+    return app
+
+
+def test_labels_then_train(app, caption_world, tmp_path):  # noqa: F811
+    runner = CliRunner()
+    labels = tmp_path / "labels.jsonl"
+    result = runner.invoke(app, ["labels", "--data", str(caption_world), "--split", "train", "--out", str(labels),
+                                 "--matcher", "lexical", "--verifier"])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in labels.read_text().splitlines()]
+    assert {r["task"] for r in records} == {"pred", "vm", "act", "cot", "tfv", "mev"}
+    assert "wrote" in result.output and '"steps": 7' in result.output
+
+    model = build_tiny_llama(tmp_path / "model", seed=1)
+    out = tmp_path / "run"
+    args = ["train", "--train", str(labels), "--val", str(labels), "--model", str(model), "--out", str(out),
+            "--stage", "both", "--steps", "2", "--no-progress"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "trainable parameters: 672" in result.output
+    adapter = out / "finetune" / "adapter"
+    assert (adapter / "adapter.safetensors").is_file()
+    config = json.loads((adapter / "adapter_config.json").read_text())
+    assert config["init"] == str(out / "pretrain" / "adapter") and config["task"] == "cot"
+    again = runner.invoke(app, args)
+    assert again.exit_code == 2 and "--resume" in again.output
+
+
+def test_bad_records_and_options_give_clear_errors(app, tmp_path):
+    runner = CliRunner()
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps({"task": "cot", "prompt": "x"}) + "\n")
+    model = build_tiny_llama(tmp_path / "model")
+    result = runner.invoke(app, ["train", "--train", str(bad), "--model", str(model), "--out", str(tmp_path / "r")])
+    assert result.exit_code == 2
+    assert "bad.jsonl" in result.output and "line 1" in result.output and "'target'" in result.output
+    result = runner.invoke(app, ["train", "--train", str(bad), "--model", str(model), "--out", str(tmp_path / "r"),
+                                 "--method", "adapters"])
+    assert result.exit_code == 2 and "unknown method" in result.output
+
+
+def test_every_command_has_help(app):
+    runner = CliRunner()
+    for command in ("labels", "train"):
+        result = runner.invoke(app, [command, "--help"])
+        assert result.exit_code == 0 and "--out" in result.output

@@ -1,0 +1,203 @@
+"""CoT label construction along expert trajectories."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from dvvln.agent import prompts
+from dvvln.env.data_root import connectivity_dir
+from dvvln.env.datasets import load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.train.entities import SpacyEntityExtractor, occurs_in, parse_entity_list
+from dvvln.train.labels import LabelBuilder, LabelConfig, replay_episode, write_jsonl
+from dvvln.train.matching import LexicalMatcher, MiniLMMatcher, ViewRef, pick_entity
+
+from tests.conftest import write_connectivity
+
+NODES = {"A": (0.0, 0.0, 1.5), "B": (0.0, 2.0, 1.5), "C": (0.0, 4.0, 1.5), "D": (0.0, 6.0, 1.5), "E": (2.0, 2.0, 1.5)}
+EDGES = [("A", "B"), ("B", "C"), ("C", "D"), ("B", "E")]
+
+
+def _sectors(**by_sector: str) -> list[str]:
+    out = ["a plain white wall"] * 8
+    for key, text in by_sector.items():
+        out[int(key[1:])] = text
+    return out
+
+
+@pytest.fixture
+def caption_world(tmp_path: Path) -> Path:
+    """A-B-C-D along +y, branch B-E along +x, with NavGPT summarized captions."""
+    root = tmp_path / "world"
+    write_connectivity(connectivity_dir(root), "scanA", NODES, EDGES)
+    (connectivity_dir(root) / "scans.txt").write_text("scanA\n")
+    captions = {
+        "A": _sectors(s0="a hallway with a grey sofa"),
+        "B": _sectors(s0="a kitchen with a table", s2="an office with a desk", s4="an entrance hall"),
+        "C": _sectors(s0="a wooden door"),
+        "D": _sectors(s0="a bedroom with a bed"),
+        "E": _sectors(s6="a hall with a lamp"),
+    }
+    folder = root / "NavGPT" / "observations_list_summarized"
+    folder.mkdir(parents=True)
+    (folder / "scanA.json").write_text(json.dumps(captions))
+    r2r = [
+        {"scan": "scanA", "path_id": 1, "path": ["A", "B", "C", "D"], "heading": 0.0, "distance": 6.0,
+         "instructions": ["Walk past the sofa, go through the kitchen and stop at the wooden door of the bedroom."]},
+        {"scan": "scanA", "path_id": 2, "path": ["E", "B", "C"], "heading": 3 * math.pi / 2, "distance": 4.0,
+         "instructions": ["Walk to the hall and turn right into the kitchen."]},
+    ]
+    (root / "R2R").mkdir()
+    (root / "R2R" / "R2R_train.json").write_text(json.dumps(r2r))
+    return root
+
+
+@pytest.fixture(scope="module")
+def spacy_extractor() -> SpacyEntityExtractor:
+    return SpacyEntityExtractor()
+
+
+def _builder(root: Path, extractor, matcher=None, config=None) -> LabelBuilder:
+    return LabelBuilder(
+        GraphStore(connectivity_dir(root)), ObservationBuilder(NavGPTCaptions(root, summarized=True)),
+        extractor, matcher or LexicalMatcher(), config,
+    )
+
+
+def test_spacy_entities_drop_directions_and_determiners(spacy_extractor):
+    found = spacy_extractor.extract([
+        "Walk between the columns and make a sharp turn right. Stop on the landing to the left of the sofa.",
+        "Walk past the refrigerator and dining table, then wait at the top of the stairs.",
+    ])
+    assert found[0] == ["columns", "landing", "sofa"]
+    assert found[1] == ["refrigerator", "dining table", "stairs"]
+
+
+def test_llm_entity_list_parsing_keeps_only_instruction_phrases():
+    instruction = "Go past the sofa and stop by the bathroom door."
+    assert parse_entity_list(" the sofa, bathroom door, television\nmore", instruction) == ["sofa", "bathroom door"]
+    assert parse_entity_list("", instruction) == []
+    assert occurs_in("bathroom  door", "the Bathroom door.") and not occurs_in("door", "doorway")
+
+
+def test_pick_entity_breaks_ties_by_progress():
+    entities = ["sofa", "kitchen", "door"]
+    assert pick_entity(entities, [0.0, 0.0, 0.0], progress=0.0) == 0
+    assert pick_entity(entities, [0.0, 0.0, 0.0], progress=1.0) == 2
+    assert pick_entity(entities, [0.1, 0.9, 0.9], progress=1.0) == 2
+    assert pick_entity(entities, [0.1, 0.9, 0.2], progress=1.0) == 1
+
+
+def test_labels_follow_the_reference_path(caption_world, spacy_extractor):
+    builder = _builder(caption_world, spacy_extractor)
+    episodes = load_episodes(caption_world, "r2r", "train")
+    records = list(builder.records(episodes))
+    cot = {(r["episode_id"], r["step"]): r for r in records if r["task"] == "cot"}
+    assert sorted(cot) == [("1_0", 0), ("1_0", 1), ("1_0", 2), ("1_0", 3), ("2_0", 0), ("2_0", 1), ("2_0", 2)]
+    # geometry: at B facing -x (arrived from E), A is on the left, C on the right, E behind
+    assert cot[("2_0", 1)]["gt_letter"] == "C"
+    assert "C. turn right to a kitchen with a table" in cot[("2_0", 1)]["prompt"]
+    assert [cot[("1_0", t)]["landmark"] for t in range(4)] == ["sofa", "kitchen", "wooden door", "bedroom"]
+    assert cot[("1_0", 3)]["gt_letter"] == "A"
+    assert cot[("1_0", 3)]["target"] == " Prediction: bedroom. View match: A supports the prediction. Action: A."
+    assert "History: Step 1. go forward to a hallway with a grey sofa. Step 2. go forward to a kitchen with a table." in cot[("1_0", 2)]["prompt"]
+    tasks = {r["task"] for r in records}
+    assert tasks == {"pred", "vm", "act", "cot"}
+    act = [r for r in records if r["task"] == "act" and r["episode_id"] == "2_0" and r["step"] == 1][0]
+    assert act["target"] == " Action: C." and act["prompt"].splitlines()[0] != cot[("2_0", 1)]["prompt"].splitlines()[0]
+    assert builder.stats.steps == 7 and builder.stats.skipped_episodes == 0
+
+
+def test_gt_letter_is_the_env_option_of_the_next_viewpoint(caption_world):
+    graphs = GraphStore(connectivity_dir(caption_world))
+    observations = ObservationBuilder(NavGPTCaptions(caption_world))
+    for episode in load_episodes(caption_world, "r2r", "train"):
+        steps = replay_episode(episode, graphs, observations)
+        path = episode.reference_path
+        for t, (observation, letter, history, view) in enumerate(steps):
+            assert observation.viewpoint == path[t]
+            if t + 1 < len(path):
+                assert observation.option(letter).viewpoint == path[t + 1]
+                assert len(history) == t
+            else:
+                assert letter == "A" and observation.option("A").is_stop
+
+
+def test_verifier_records_are_an_explicit_option(caption_world, spacy_extractor):
+    episodes = load_episodes(caption_world, "r2r", "train")
+    plain = list(_builder(caption_world, spacy_extractor).records(episodes))
+    assert not [r for r in plain if r["task"] in ("tfv", "mev")]
+    config = LabelConfig(verifier=True, tfv_negatives=2, mev_entities=1, seed=3)
+    records = list(_builder(caption_world, spacy_extractor, config=config).records(episodes))
+    tfv = [r for r in records if r["task"] == "tfv"]
+    mev = [r for r in records if r["task"] == "mev"]
+    assert {r["target"] for r in tfv if r["label"]} == {" True"}
+    assert {r["target"] for r in tfv if not r["label"]} == {" False"}
+    for r in tfv:
+        assert (r["candidate_letter"] == r["gt_letter"]) == r["label"]
+        assert f"Action: {r['candidate_letter']}." in r["prompt"]
+    assert len([r for r in tfv if r["label"]]) == 7
+    for r in mev:
+        assert "[MASK]" in r["prompt"] and r["target"] == " " + r["masked_entity"]
+        assert r["masked_entity"] not in r["prompt"].split("Observation:")[0].lower()
+    again = list(_builder(caption_world, spacy_extractor, config=config).records(episodes))
+    assert again == records
+
+
+def test_write_jsonl_is_atomic_and_readable(tmp_path):
+    path = tmp_path / "out" / "labels.jsonl"
+    assert write_jsonl([{"task": "act", "prompt": "p", "target": " t"}], path) == 1
+    with pytest.raises(RuntimeError):
+        def broken():
+            yield {"task": "act", "prompt": "p2", "target": " t"}
+            raise RuntimeError("interrupted")
+
+        write_jsonl(broken(), path)
+    assert [json.loads(line)["prompt"] for line in path.read_text().splitlines()] == ["p"]
+    assert [p.name for p in path.parent.iterdir()] == ["labels.jsonl"]
+
+
+def test_minilm_matcher_prefers_the_semantically_closest_entity():
+    matcher = MiniLMMatcher()
+    view = ViewRef("s", "v", 0.0, 0.0, "a bathroom with a white sink and a toilet")
+    scores = matcher.scores([(["sofa", "bathroom sink", "staircase"], view)])[0]
+    assert max(range(3), key=scores.__getitem__) == 1
+    assert matcher.scores([(["sofa"], ViewRef("s", "v", 0.0, 0.0, None))]) == [[0.0]]
+
+
+@pytest.mark.realdata
+def test_labels_on_real_r2r_train_slice(real_data, spacy_extractor):
+    episodes = load_episodes(real_data, "r2r", "train")[:24]
+    graphs = GraphStore(connectivity_dir(real_data))
+    builder = LabelBuilder(graphs, ObservationBuilder(NavGPTCaptions(real_data)), spacy_extractor, LexicalMatcher(),
+                           LabelConfig(tasks=("cot",)))
+    records = [r for r in builder.records(episodes)]
+    assert builder.stats.skipped_episodes == 0
+    by_id = {e.episode_id: e for e in episodes}
+    assert len(records) == sum(len(e.reference_path) for e in episodes)
+    instruction_landmarks = 0
+    for record in records:
+        episode = by_id[record["episode_id"]]
+        if record["landmark_source"] == "instruction":
+            assert occurs_in(record["landmark"], episode.instruction)
+            instruction_landmarks += 1
+        # independent replay: heading after each move is the move's own heading
+        graph = graphs.get(episode.scan)
+        heading = episode.start_heading
+        for a, b in zip(episode.reference_path[: record["step"]], episode.reference_path[1 : record["step"] + 1]):
+            heading = graph.heading_elevation(a, b)[0]
+        t = record["step"]
+        observation = ObservationBuilder(NavGPTCaptions(real_data)).observe(graph, episode.reference_path[t], heading)
+        if t + 1 < len(episode.reference_path):
+            expected = observation.option_for_viewpoint(episode.reference_path[t + 1]).letter
+        else:
+            expected = "A"
+        assert record["gt_letter"] == expected
+        assert record["target"] == prompts.cot_target(record["landmark"], expected)
+        assert observation.text()[1:-1] in record["prompt"]
+    assert instruction_landmarks >= 0.9 * len(records)

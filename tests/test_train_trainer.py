@@ -1,0 +1,199 @@
+"""Bias tuning / LoRA training on a tiny random Llama: what trains, save/load, resume."""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dvvln.agent import prompts
+from dvvln.llm.adapters import load_causal_lm, normbias_parameter_names
+from dvvln.llm.tiny import build_tiny_llama
+from dvvln.train.data import collate, read_records, tokenize_records
+from dvvln.train.labels import write_jsonl
+from dvvln.train.trainer import (
+    TrainConfig,
+    lr_lambda,
+    make_optimizer,
+    prepare_model,
+    target_loss_sum,
+    train,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread; on a shared CPU extra OpenMP threads spin."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+
+
+@pytest.fixture(scope="module")
+def train_file(tmp_path_factory) -> Path:
+    """Navigation records of all four tasks with varied lengths (a few dozen)."""
+    rng = random.Random(0)
+    rooms = ["kitchen", "sofa", "door", "stairs", "bedroom", "window", "table"]
+    records = []
+    for i in range(24):
+        picked = rng.sample(rooms, rng.randint(2, 5))
+        options = prompts.letter_options(["stop"] + [f"go forward to a {room}" for room in picked])
+        letter = prompts.option_letter(rng.randint(0, len(picked)))
+        history = [f"turn left to a {room}" for room in rng.sample(rooms, rng.randint(0, 2))]
+        instruction = f"Walk to the {picked[0]} and stop."
+        for task in ("pred", "vm", "act", "cot"):
+            records.append({
+                "task": task, "episode_id": str(i), "step": 0,
+                "prompt": prompts.build_task_prompt(task, instruction, options, history),
+                "target": prompts.task_target(task, picked[0], letter),
+            })
+    path = tmp_path_factory.mktemp("data") / "train.jsonl"
+    write_jsonl(records, path)
+    return path
+
+
+def _config(tiny_model, train_file, out, **overrides) -> TrainConfig:
+    settings = dict(
+        train=str(train_file), out=str(out), model=str(tiny_model), stage="finetune", steps=6,
+        lr=1e-2, warmup=2, batch_tokens=1024, save_every=100, eval_every=100,
+    )
+    settings.update(overrides)
+    return TrainConfig(**settings)
+
+
+def _logits(model, tokenizer, text: str) -> torch.Tensor:
+    ids = tokenizer(text, return_tensors="pt")
+    model.eval()
+    with torch.no_grad():
+        return model(**ids).logits
+
+
+def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
+    config = _config(tiny_model, train_file, tmp_path / "run", autocast="none")
+    initial, _, count = prepare_model(config)
+    before = {k: v.clone() for k, v in initial.state_dict().items()}
+    declared = set(normbias_parameter_names(initial))
+    assert count == sum(initial.get_parameter(n).numel() for n in declared)
+    assert all(n.endswith("bias") or "norm" in n for n in declared)
+    assert all(float(initial.get_parameter(n).detach().abs().max()) == 0.0 for n in declared if n.endswith("bias"))
+    result = train(config, progress=False, log=lambda _: None)
+    after = result.model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed == declared
+    assert result.trainable_parameters == count
+    saved = load_file(str(result.adapter / "adapter.safetensors"))
+    assert set(saved) == declared
+    meta = json.loads((result.adapter / "adapter_config.json").read_text())
+    assert meta["method"] == "normbias" and meta["trainable_parameters"] == count
+    assert meta["base_model"] == str(Path(tiny_model).resolve()) and meta["seed"] == 0
+
+
+def test_reloaded_adapter_reproduces_trained_logits(tiny_model, train_file, tmp_path):
+    result = train(_config(tiny_model, train_file, tmp_path / "run"), progress=False, log=lambda _: None)
+    text = "Input: Instruction: Walk to the kitchen.\nOutput:"
+    trained = _logits(result.model, result.tokenizer, text)
+    model, tokenizer = load_causal_lm(None, adapter=result.adapter)
+    assert torch.equal(trained, _logits(model, tokenizer, text))
+    base, _ = load_causal_lm(str(tiny_model))
+    assert not torch.allclose(trained, _logits(base, tokenizer, text))
+
+
+def test_loss_is_on_target_tokens_only_and_matches_the_hf_loss(tiny_model, train_file):
+    model, tokenizer = load_causal_lm(str(tiny_model))
+    records = read_records(train_file, limit=5)
+    examples, _ = tokenize_records(records, tokenizer)
+    batch = collate(examples, tokenizer.pad_token_id)
+    loss_sum, count = target_loss_sum(model, batch)
+    assert count == sum(e.target_len for e in examples)
+    with torch.no_grad():
+        reference = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], labels=batch["labels"]).loss
+    assert torch.allclose(loss_sum / count, reference, atol=1e-5)
+    # changing a prompt token's label-free position does not move the loss; changing a target does
+    altered = {k: v.clone() for k, v in batch.items()}
+    altered["labels"][0, examples[0].prompt_len] = (int(altered["labels"][0, examples[0].prompt_len]) + 1) % len(tokenizer)
+    assert not torch.allclose(target_loss_sum(model, altered)[0], loss_sum)
+
+
+def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
+    settings = dict(steps=9, grad_accum=2, batch_tokens=700, save_every=2)
+    full = train(_config(tiny_model, train_file, tmp_path / "full", **settings), progress=False, log=lambda _: None)
+    interrupted = _config(tiny_model, train_file, tmp_path / "part", **settings)
+    first = train(interrupted, progress=False, log=lambda _: None, stop_after=5)
+    assert first.steps == 5 and not (tmp_path / "part" / "adapter").exists()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(interrupted, progress=False, log=lambda _: None)
+    changed = _config(tiny_model, train_file, tmp_path / "part", resume=True, **{**settings, "steps": 10})
+    with pytest.raises(ValueError, match="steps"):
+        train(changed, progress=False, log=lambda _: None)
+    messages = []
+    resumed = train(_config(tiny_model, train_file, tmp_path / "part", resume=True, **settings),
+                    progress=False, log=messages.append)
+    assert "resumed from step 4" in messages  # last checkpoint every 2 steps before the stop at 5
+    assert resumed.steps == 9
+    a = load_file(str(full.adapter / "adapter.safetensors"))
+    b = load_file(str(resumed.adapter / "adapter.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert [r["loss"] for r in full.history] == [r["loss"] for r in resumed.history]
+
+
+def test_lora_trains_adapters_only_and_reloads(tiny_model, train_file, tmp_path):
+    result = train(_config(tiny_model, train_file, tmp_path / "lora", method="lora", lora_r=4, steps=4),
+                   progress=False, log=lambda _: None)
+    trainable = [n for n, p in result.model.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    assert (result.adapter / "adapter_model.safetensors").is_file()
+    meta = json.loads((result.adapter / "dvvln_adapter.json").read_text())
+    assert meta["method"] == "lora" and meta["trainable_parameters"] == result.trainable_parameters
+    text = "Input: Instruction: Walk to the sofa.\nOutput:"
+    trained = _logits(result.model, result.tokenizer, text)
+    unmerged, tokenizer = load_causal_lm(None, adapter=result.adapter, merge_lora=False)
+    assert torch.equal(trained, _logits(unmerged, tokenizer, text))
+    merged, _ = load_causal_lm(None, adapter=result.adapter)
+    assert torch.allclose(trained, _logits(merged, tokenizer, text), atol=1e-5)
+
+
+def test_pretrain_then_finetune_from_the_pretrained_adapter(tiny_model, train_file, tmp_path):
+    pre = train(_config(tiny_model, train_file, tmp_path / "pre", stage="pretrain", steps=3),
+                progress=False, log=lambda _: None)
+    assert pre.train_examples == 72
+    finetune = _config(tiny_model, train_file, tmp_path / "ft", stage="finetune", init=str(pre.adapter), steps=2)
+    model, _, _ = prepare_model(finetune)
+    saved = load_file(str(pre.adapter / "adapter.safetensors"))
+    assert all(torch.equal(model.get_parameter(k), v) for k, v in saved.items())
+    result = train(finetune, progress=False, log=lambda _: None)
+    assert result.train_examples == 24
+    assert json.loads((result.adapter / "adapter_config.json").read_text())["init"] == str(pre.adapter)
+    with pytest.raises(ValueError, match="is normbias"):
+        prepare_model(_config(tiny_model, train_file, tmp_path / "x", method="lora", init=str(pre.adapter)))
+
+
+def test_warmup_then_cosine_schedule_and_decay_groups(tiny_model, train_file, tmp_path):
+    factor = lr_lambda(total_steps=10, warmup=2, min_ratio=0.0)
+    values = [factor(s) for s in range(10)]
+    assert values[0] == 0.5 and values[1] == 1.0 and values[2] == 1.0
+    assert all(a >= b for a, b in zip(values[2:], values[3:])) and values[-1] < 0.05
+    config = _config(tiny_model, train_file, tmp_path / "run")
+    model, _, _ = prepare_model(config)
+    groups = make_optimizer(model, config).param_groups
+    assert [g["weight_decay"] for g in groups] == [0.0]
+    config.decay_1d = True
+    assert [g["weight_decay"] for g in make_optimizer(model, config).param_groups] == [0.02]
+
+
+def test_validation_loss_is_logged(tiny_model, train_file, tmp_path):
+    result = train(_config(tiny_model, train_file, tmp_path / "run", val=str(train_file), eval_every=3),
+                   progress=False, log=lambda _: None)
+    logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logged if "val_loss" in r] == [3, 6]
+    assert result.val_loss == logged[-1]["val_loss"] or abs(result.val_loss - logged[-1]["val_loss"]) < 1e-6
+    assert logged[-1]["loss"] < logged[0]["loss"]
