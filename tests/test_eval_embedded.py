@@ -1,0 +1,41 @@
+"""End to end with the real embedded SmolLM2 and the shipped world adapter on a tiny world."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from dvvln.cli import app
+from dvvln.eval.setup import shipped_adapters
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    from dvvln.world import WorldConfig, build_world
+
+    root = tmp_path_factory.mktemp("tinyworld") / "world"
+    build_world(root, 0, WorldConfig.tiny())
+    return root
+
+
+def test_world_adapter_is_shipped():
+    assert "world" in shipped_adapters()
+
+
+def test_eval_with_embedded_model_and_world_adapter(tiny_world, tmp_path):
+    out = tmp_path / "dual"
+    result = CliRunner().invoke(app, [
+        "eval", "--data", str(tiny_world), "--split", "val_unseen", "--selector", "dual", "--adapter", "world",
+        "--out", str(out), "--limit", "2", "--K", "2", "--P", "2", "--R", "1", "--seed", "0", "--threads", "2",
+    ])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 2
+    # the adapter has learned the output format: most samples parse
+    counts = metrics["navigator_counts"]
+    assert counts["samples_unparsable"] <= 0.25 * counts["samples"]
+    record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
+    assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
+    assert json.loads((out / "submission.json").read_text())[0]["trajectory"][0][0]
