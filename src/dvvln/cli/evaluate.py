@@ -14,7 +14,7 @@ from dvvln.cli.common import DataOption, data_root_or_exit
 SelectorOpt = typer.Option("dual", "--selector", help="greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive.")
 AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world, r2r), a path, or none.")
 ModelOpt = typer.Option(None, "--model", help="Model directory or GGUF file (default: the embedded SmolLM2-135M); the model name for --backend openai.")
-BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers), openai (any OpenAI-compatible server) or vllm.")
+BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers) or openai (any OpenAI-compatible server, e.g. vllm serve).")
 BaseUrlOpt = typer.Option(None, "--base-url", help="Server URL for --backend openai, e.g. http://127.0.0.1:8000/v1.")
 OutOpt = typer.Option(..., "--out", help="Output directory (results.jsonl, submission.json, metrics.json); runs resume here.")
 DatasetOpt = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie.")
@@ -183,9 +183,9 @@ def report_command(
 
 def demo_command(
     out: Path = typer.Option(Path("dvvln-demo"), "--out", help="Where the world, runs and report go."),
-    episodes: int = typer.Option(8, "--episodes", help="val_unseen episodes in the ablation."),
+    episodes: int = typer.Option(3, "--episodes", help="val_unseen episodes in the ablation."),
     seed: int = typer.Option(0, "--seed", help="Seed of the world and of every sampled draw."),
-    modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev", "--modes", help="Selectors to compare."),
+    modes: str = typer.Option("greedy,vote,tfv,mev,dual", "--modes", help="Selectors to compare (the paper's ablation rows; add dual-ev, dual-adaptive)."),
     adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world)."),
     threads: Optional[int] = ThreadsOpt,
 ) -> None:

@@ -10,6 +10,8 @@ Why a hand-written decoding loop instead of ``model.generate``:
 * rows that hit EOS or a stop string leave the batch at once (their KV cache rows
   are dropped), rather than being padded along until the slowest row finishes.
 * prefill computes logits for the last position only.
+* bf16 autocast wraps a whole call under ``torch.no_grad`` (not inference mode),
+  so autocast's cache keeps the bf16 weight copies across decode steps.
 """
 
 from __future__ import annotations
@@ -302,7 +304,7 @@ class HFBackend:
         self.last_usage = usage
         self.usage.add(usage)
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def _decode_batch(
         self,
         prompt_ids: list[list[int]],
@@ -440,7 +442,7 @@ class HFBackend:
         self._account(usage)
         return totals
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
         ids, mask, positions = self._left_pad([context + scored for context, scored in pairs])
         longest = max(len(scored) for _, scored in pairs)
@@ -483,12 +485,13 @@ class HFBackend:
             started = time.perf_counter()
             usage = TokenUsage(calls=1, prompts=len(fast))
             chunks = self._chunks([len(context) for _, context, _ in fast], 1)
-            for chunk in chunks:
-                batch = [fast[k] for k in chunk]
-                log_rows = self._next_token_logprobs([context for _, context, _ in batch])
-                for (index, _, tokens), row in zip(batch, log_rows):
-                    values = row[torch.tensor(tokens, dtype=torch.long)]
-                    results[index] = torch.softmax(values, dim=0).tolist()
+            with self._precision():
+                for chunk in chunks:
+                    batch = [fast[k] for k in chunk]
+                    log_rows = self._next_token_logprobs([context for _, context, _ in batch])
+                    for (index, _, tokens), row in zip(batch, log_rows):
+                        values = row[torch.tensor(tokens, dtype=torch.long)]
+                        results[index] = torch.softmax(values, dim=0).tolist()
             usage.prompt_tokens = sum(len(context) for _, context, _ in fast)
             usage.scored_tokens = sum(len(tokens) for _, _, tokens in fast)
             usage.seconds = time.perf_counter() - started
@@ -535,7 +538,7 @@ class HFBackend:
         self._account(usage)
         return results
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def _all_logprobs(self, rows: list[list[int]]) -> list[list[float]]:
         """log p(token t | tokens < t) for t >= 1 of every row (left padded batch)."""
         ids, mask, positions = self._left_pad(rows)
@@ -552,7 +555,7 @@ class HFBackend:
             out.append(window.gather(1, target).view(-1).tolist())
         return out
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
         ids, mask, positions = self._left_pad(contexts)
         logits = self._forward(ids, mask, positions, None, logits_to_keep=1)[:, -1, :]
