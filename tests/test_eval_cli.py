@@ -18,10 +18,18 @@ def tiny_model(tmp_path_factory):
     return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
 
 
+def _records(run_dir):
+    """results.jsonl without the measured wall-clock cost (the only non-deterministic field)."""
+    records = [json.loads(line) for line in (run_dir / "results.jsonl").read_text().splitlines()]
+    for record in records:
+        record.pop("cost")
+    return records
+
+
 def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     out = tmp_path / "run"
     args = ["eval", "--data", str(line_world), "--split", "val_seen", "--selector", "dual", "--model", str(tiny_model),
-            "--out", str(out), "--K", "2", "--P", "2", "--R", "1", "--limit", "1", "--seed", "3"]
+            "--out", str(out), "--K", "2", "--P", "2", "--R", "1", "--limit", "1", "--max-new-tokens", "6", "--seed", "3"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
@@ -34,13 +42,13 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     again = CliRunner().invoke(app, again_args)
     assert again.exit_code == 0, again.output
     assert (tmp_path / "again" / "submission.json").read_text() == (out / "submission.json").read_text()
-    assert (tmp_path / "again" / "results.jsonl").read_text() == (out / "results.jsonl").read_text()
+    assert _records(tmp_path / "again") == _records(out)
     samples = [s for line in (out / "results.jsonl").read_text().splitlines() for st in json.loads(line)["steps"] for s in st["samples"]]
     assert len(set(samples)) > 1  # really sampled
     other_args = [a if a != "3" else "4" for a in again_args]
     other_args = [str(tmp_path / "other") if a == str(tmp_path / "again") else a for a in other_args]
     assert CliRunner().invoke(app, other_args).exit_code == 0
-    assert (tmp_path / "other" / "results.jsonl").read_text() != (out / "results.jsonl").read_text()
+    assert _records(tmp_path / "other") != _records(out)
     # resuming a finished run does no new work and keeps the files
     before = (out / "results.jsonl").read_text()
     assert CliRunner().invoke(app, args).exit_code == 0

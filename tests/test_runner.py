@@ -52,6 +52,8 @@ def test_resume_after_kill_gives_the_same_files(line_world, tmp_path):
     run_metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     for key in ("SR", "SPL", "NE", "nDTW", "episodes", "decisions"):
         assert run_metrics[key] == ref_metrics[key]
+    # cost per decision survives a resume: it is kept per episode in results.jsonl
+    assert run_metrics["cost_per_decision"]["backend_calls"] > 0
 
 
 def test_traces_and_metrics(line_world, tmp_path):

@@ -33,6 +33,7 @@ BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in loc
 EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
 ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
 ExampleOpt = typer.Option(True, "--example/--no-example", help="Include the in-context example in navigation prompts.")
+MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
 def _settings(**kw):
@@ -88,7 +89,7 @@ def eval_command(
     model: Optional[str] = ModelOpt, backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt,
     temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
-    example: bool = ExampleOpt,
+    example: bool = ExampleOpt, max_new_tokens: int = MaxNewOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -96,7 +97,7 @@ def eval_command(
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
-                         entities=entities, in_context_example=example)
+                         entities=entities, in_context_example=example, max_new_tokens=max_new_tokens)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     if ray is not None:

@@ -27,6 +27,7 @@ from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
 
 RESULTS = "results.jsonl"
+COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens")
 SUBMISSION = "submission.json"
 METRICS = "metrics.json"
 
@@ -115,6 +116,8 @@ class EvalRunner:
     def _run_group(self, group: Sequence[Episode], sink) -> int:
         env = NavEnv(group, self.graphs, self.observer)
         traces: list[list[dict]] = [[] for _ in group]
+        costs: list[dict] = [dict.fromkeys(COST_KEYS, 0.0) for _ in group]
+        usage = self.navigator.backend.usage
         written = set()
         finished = 0
         begin = time.perf_counter()
@@ -122,7 +125,7 @@ class EvalRunner:
             active = env.active
             for i, state in enumerate(env.states):
                 if state.done and i not in written:
-                    self._write(sink, state, traces[i])
+                    self._write(sink, state, traces[i], costs[i])
                     written.add(i)
                     finished += 1
             if not active:
@@ -132,14 +135,20 @@ class EvalRunner:
                                        env.states[i].episode.instruction, env.observe(i), env.states[i].history)
                 for i in active
             ]
+            before = (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens, usage.scored_tokens)
             decisions = self.navigator.decide(contexts)
+            after = (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens, usage.scored_tokens)
+            # a lock-step phase serves every active episode: its cost is shared equally
+            share = [(b - a) / len(active) for a, b in zip(before, after)]
             for i, context, decision in zip(active, contexts, decisions):
                 traces[i].append(decision.trace(context))
+                for key, value in zip(COST_KEYS, share):
+                    costs[i][key] += value
             env.step({i: d.letter for i, d in zip(active, decisions)})
         self.seconds += time.perf_counter() - begin
         return finished
 
-    def _write(self, sink, state, trace: list[dict]) -> None:
+    def _write(self, sink, state, trace: list[dict], cost: dict) -> None:
         record = {
             "episode_id": state.episode.episode_id,
             "scan": state.episode.scan,
@@ -147,6 +156,7 @@ class EvalRunner:
             "trajectory": state.trajectory,
             "ended_by": state.ended_by,
             "decisions": len(trace),
+            "cost": {k: round(v, 6) for k, v in cost.items()},
             "steps": trace,
         }
         sink.write(json.dumps(record) + "\n")
@@ -185,14 +195,12 @@ class EvalRunner:
             "wall_seconds_this_process": round(self.seconds, 3),
             "config": self.config,
         })
-        new_decisions = self.navigator.counts.get("decisions", 0)
-        if new_decisions:
+        # cost per decision from the per-episode records, so a resumed run still reports it
+        costed = [done[e.episode_id] for e in self.episodes if "cost" in done[e.episode_id]]
+        costed_decisions = sum(r["decisions"] for r in costed)
+        if costed_decisions:
             metrics["cost_per_decision"] = {
-                "backend_calls": round(usage["calls"] / new_decisions, 4),
-                "prompt_tokens": round(usage["prompt_tokens"] / new_decisions, 2),
-                "generated_tokens": round(usage["generated_tokens"] / new_decisions, 2),
-                "scored_tokens": round(usage["scored_tokens"] / new_decisions, 2),
-                "wall_seconds": round(self.seconds / new_decisions, 5),
+                key: round(sum(r["cost"][key] for r in costed) / costed_decisions, 5) for key in COST_KEYS
             }
         atomic_write_json(self.out_dir / METRICS, metrics)
         return metrics
