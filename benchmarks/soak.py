@@ -75,7 +75,7 @@ def settings_for(args):
     from dvvln.eval.setup import EvalSettings
 
     return EvalSettings(dataset="r2r", split=args.split, limit=args.limit, selector=args.selector, K=args.K, P=args.P,
-                        R=args.R, seed=args.seed, batch_episodes=args.batch_episodes)
+                        R=args.R, seed=args.seed, batch_episodes=args.batch_episodes, max_new_tokens=args.max_new_tokens)
 
 
 def hf_options() -> dict:
@@ -271,7 +271,8 @@ def parent(args) -> int:
           f"fault rate {args.fault_rate}, seed {args.seed}; work dir {workdir}", flush=True)
     reference = workdir / "reference"
     begin = time.perf_counter()
-    backend = FaultPlan(digest=args.model == "tiny")(make_backend("hf", model=model_path, **hf_options()))
+    # one thread, like each worker (torch threads collapse on an oversubscribed CPU)
+    backend = FaultPlan(digest=args.model == "tiny")(make_backend("hf", model=model_path, threads=1, **hf_options()))
     run_one(backend, data, settings, reference)
     print(f"undisturbed single-process reference: {time.perf_counter() - begin:.1f} s", flush=True)
     rng = random.Random(args.seed)
@@ -324,6 +325,8 @@ def main() -> int:
     parser.add_argument("--P", type=int, default=2)
     parser.add_argument("--R", type=int, default=1)
     parser.add_argument("--batch-episodes", type=int, default=None)
+    parser.add_argument("--max-new-tokens", type=int, default=12,
+                        help="navigation answer length (12 is plenty for the tiny model's digest; 40 for real models)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--kills", type=int, default=3, help="driver SIGKILLs per part")
     parser.add_argument("--fault-rate", type=float, default=0.1)

@@ -44,7 +44,7 @@ from dvvln.llm.scripted import ScriptedBackend
 from tests.conftest import LINE_EDGES, LINE_NODES, write_connectivity
 
 HF_OPTIONS = {"autocast": False, "batch_size": 1}
-SETTINGS = dict(selector="dual", K=4, P=2, R=1, seed=3)
+SETTINGS = dict(selector="dual", K=4, P=2, R=1, seed=3, max_new_tokens=10)  # short: only their digest matters
 
 
 # ------------------------------------------------------------------ no Ray needed
@@ -196,11 +196,17 @@ def tiny_model(tmp_path_factory) -> str:
 @pytest.fixture(scope="module")
 def reference(world, tiny_model, tmp_path_factory) -> Path:
     """One undisturbed single-process run (no Ray)."""
+    import torch
+
     settings = EvalSettings(**SETTINGS)
     data = load_eval_data(world, settings)
-    backend = FaultPlan(digest=True)(make_backend("hf", model=tiny_model, **HF_OPTIONS))
-    out = tmp_path_factory.mktemp("reference")
-    metrics = run_one(backend, data, settings, out)
+    threads = torch.get_num_threads()
+    try:  # one thread like each worker: faster for a tiny model on a busy machine
+        backend = FaultPlan(digest=True)(make_backend("hf", model=tiny_model, threads=1, **HF_OPTIONS))
+        out = tmp_path_factory.mktemp("reference")
+        metrics = run_one(backend, data, settings, out)
+    finally:
+        torch.set_num_threads(threads)
     assert metrics["episodes"] == 8
     assert metrics["decision_flags"]["verified"] > 0  # verification ran, so it is compared too
     return out
