@@ -201,3 +201,52 @@ def test_labels_on_real_r2r_train_slice(real_data, spacy_extractor):
         assert record["target"] == prompts.cot_target(record["landmark"], expected)
         assert observation.text()[1:-1] in record["prompt"]
     assert instruction_landmarks >= 0.9 * len(records)
+
+
+def test_llm_extractor_runs_through_a_real_backend_and_falls_back(tmp_path, spacy_extractor):
+    import torch
+
+    from dvvln.llm.adapters import load_causal_lm
+    from dvvln.llm.hf import HFBackend
+    from dvvln.llm.tiny import build_tiny_llama
+    from dvvln.train.entities import LLMEntityExtractor
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, tokenizer = load_causal_lm(str(build_tiny_llama(tmp_path / "model", seed=0)))
+        backend = HFBackend.from_model(model, tokenizer)
+        instructions = ["Walk past the sofa and stop at the bathroom door.", "Go up the stairs to the bedroom."]
+        found = LLMEntityExtractor(backend, max_new_tokens=12).extract(instructions)
+        with_fallback = LLMEntityExtractor(backend, max_new_tokens=12, fallback=spacy_extractor).extract(instructions)
+    finally:
+        torch.set_num_threads(previous)
+    assert all(occurs_in(e, text) for entities, text in zip(found, instructions) for e in entities)
+    expected = spacy_extractor.extract(instructions)
+    # an untrained model names nothing usable, so every list comes from the fallback
+    for mine, theirs, spacy in zip(found, with_fallback, expected):
+        assert theirs == (mine or spacy)
+    assert backend.usage.prompts >= 4
+
+
+def test_clip_matcher_uses_the_image_scorer_and_falls_back_without_images():
+    from dvvln.train.matching import ClipMatcher
+
+    seen = []
+
+    def scorer(entities, view):
+        """Stands in for CLIP: views with a viewpoint named 'img*' have images."""
+        seen.append(view.viewpoint)
+        if not view.viewpoint.startswith("img"):
+            return None
+        return [float(len(e)) for e in entities]
+
+    matcher = ClipMatcher(scorer, fallback=LexicalMatcher())
+    with_image = ViewRef("s", "img1", 0.0, 0.0, "a sofa")
+    without = ViewRef("s", "vp2", 0.0, 0.0, "a sofa")
+    scores = matcher.scores([(["sofa", "bathroom door"], with_image), (["sofa", "bathroom door"], without)])
+    assert scores[0] == [4.0, 13.0]
+    assert scores[1] == LexicalMatcher().scores([(["sofa", "bathroom door"], without)])[0]
+    assert seen == ["img1", "vp2"]
+    with pytest.raises(FileNotFoundError, match="no image"):
+        ClipMatcher(scorer).scores([(["sofa"], without)])

@@ -197,3 +197,20 @@ def test_validation_loss_is_logged(tiny_model, train_file, tmp_path):
     assert [r["step"] for r in logged if "val_loss" in r] == [3, 6]
     assert result.val_loss == logged[-1]["val_loss"] or abs(result.val_loss - logged[-1]["val_loss"]) < 1e-6
     assert logged[-1]["loss"] < logged[0]["loss"]
+
+
+@pytest.mark.slow
+def test_embedded_model_bias_tuning_layout_and_one_step(tmp_path):
+    """SmolLM2-135M: the paper's layout gives 30 x (5,184 biases + 1,152 norm weights) + 576."""
+    config = TrainConfig(train="unused.jsonl", out=str(tmp_path), model="embedded", steps=1)
+    model, tokenizer, count = prepare_model(config)
+    assert count == 30 * (5184 + 1152) + 576 == 190_656
+    record = {"task": "act", "prompt": prompts.build_task_prompt("act", "Walk to the sofa.", ["A. stop", "B. go forward to a sofa"], []),
+              "target": prompts.action_target("B")}
+    examples, _ = tokenize_records([record], tokenizer)
+    batch = collate(examples, tokenizer.pad_token_id)
+    loss, n = target_loss_sum(model, batch, "bf16")
+    (loss / n).backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads) and any(float(g.abs().sum()) > 0 for g in grads)
+    assert all(p.grad is None for p in model.parameters() if not p.requires_grad)
