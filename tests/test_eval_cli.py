@@ -61,6 +61,16 @@ def test_unknown_adapter_is_clear():
     assert resolve_adapter("none") is None
 
 
+def test_a_world_folder_does_not_shadow_the_shipped_adapter(tmp_path, monkeypatch):
+    (tmp_path / "world").mkdir()
+    monkeypatch.chdir(tmp_path)
+    resolved = resolve_adapter("world")
+    assert resolved is not None and (resolved / "adapter_config.json").is_file()
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(FileNotFoundError, match="not an adapter directory"):
+        resolve_adapter(str(tmp_path / "plain"))
+
+
 def test_ablation_table_and_report(line_world, tmp_path):
     settings = EvalSettings(split="val_seen", K=4, P=2, R=1)
     data = load_eval_data(line_world, settings)

@@ -19,22 +19,31 @@ from dvvln.llm.base import LLMBackend
 ADAPTERS_DIR = Path(__file__).resolve().parent.parent / "adapters"
 
 
+def _is_adapter_dir(path: Path) -> bool:
+    return (path / "adapter_config.json").is_file() or (path / "dvvln_adapter.json").is_file()
+
+
 def shipped_adapters() -> list[str]:
     if not ADAPTERS_DIR.is_dir():
         return []
-    return sorted(p.name for p in ADAPTERS_DIR.iterdir() if (p / "adapter_config.json").is_file() or (p / "dvvln_adapter.json").is_file())
+    return sorted(p.name for p in ADAPTERS_DIR.iterdir() if _is_adapter_dir(p))
 
 
 def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
-    """A shipped adapter name (``world``, ``r2r``), a path, or none (``none``/None)."""
+    """An adapter directory, a shipped adapter name (``world``), or none (``none``/None).
+
+    A directory counts only if it holds an adapter config, so a synthetic world built
+    at ``./world`` does not shadow the shipped ``world`` adapter."""
     if name_or_path is None or str(name_or_path).lower() in ("", "none"):
         return None
     candidate = Path(name_or_path).expanduser()
-    if candidate.is_dir():
+    if candidate.is_dir() and _is_adapter_dir(candidate):
         return candidate
     shipped = ADAPTERS_DIR / str(name_or_path)
-    if shipped.is_dir():
+    if _is_adapter_dir(shipped):
         return shipped
+    if candidate.is_dir():
+        raise FileNotFoundError(f"{candidate} has no adapter_config.json (or dvvln_adapter.json): not an adapter directory")
     raise FileNotFoundError(
         f"adapter {name_or_path!r} is neither a directory nor a shipped adapter "
         f"(shipped: {', '.join(shipped_adapters()) or 'none'})"
