@@ -32,7 +32,7 @@ from dvvln.llm.adapters import (
     resolve_device,
 )
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.util import cut_at_stop, normalize_stop, row_seed, validate_sampling
+from dvvln.llm.util import check_generate_args, cut_at_stop, row_seed, UsageAccounting
 
 
 @lru_cache(maxsize=1)
@@ -71,7 +71,7 @@ def _cache_keyword(model) -> str:
     return "cache" if "cache" in parameters else "past_key_values"
 
 
-class HFBackend:
+class HFBackend(UsageAccounting):
     """Batched generation and scoring with a local transformers causal LM.
 
     ``dtype``: "auto" (fp32 on CPU, bf16 on a bf16-capable GPU), "fp32" or "bf16".
@@ -254,10 +254,7 @@ class HFBackend:
         seed: int = 0,
     ) -> list[list[str]]:
         """n completions per prompt; temperature 0 is greedy (one decode, n copies)."""
-        if isinstance(prompts, str):
-            raise TypeError("prompts must be a sequence of strings, not one string")
-        validate_sampling(n, temperature, top_p, max_new_tokens)
-        stop = normalize_stop(stop)
+        stop = check_generate_args(prompts, n, temperature, top_p, max_new_tokens, stop)
         started = time.perf_counter()
         usage = TokenUsage(calls=1, prompts=len(prompts))
         greedy = temperature == 0
@@ -299,10 +296,6 @@ class HFBackend:
             for position, index in enumerate(chunk):
                 results[index] = texts[position * samples : (position + 1) * samples]
                 reasons[index] = finished[position * samples : (position + 1) * samples]
-
-    def _account(self, usage: TokenUsage) -> None:
-        self.last_usage = usage
-        self.usage.add(usage)
 
     @torch.no_grad()
     def _decode_batch(

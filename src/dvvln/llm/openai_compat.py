@@ -21,7 +21,7 @@ import httpx
 
 from dvvln.llm.base import TokenUsage
 from dvvln.llm.choices import normalize_logprobs
-from dvvln.llm.util import cut_at_stop, normalize_stop, validate_sampling
+from dvvln.llm.util import check_generate_args, cut_at_stop, UsageAccounting
 
 RETRY_STATUS = {408, 409, 425, 429, 500, 502, 503, 504}
 API_KEY_VARS = ("DVVLN_API_KEY", "OPENAI_API_KEY")
@@ -32,7 +32,7 @@ class BackendError(RuntimeError):
     """The server refused a request or kept failing after all retries."""
 
 
-class OpenAICompatBackend:
+class OpenAICompatBackend(UsageAccounting):
     """LLMBackend over HTTP.
 
     ``model``: the served model id; "default" asks ``/v1/models`` for the first.
@@ -151,10 +151,6 @@ class OpenAICompatBackend:
         size = self.prompts_per_request
         return [list(range(start, min(count, start + size))) for start in range(0, count, size)]
 
-    def _account(self, usage: TokenUsage) -> None:
-        self.last_usage = usage
-        self.usage.add(usage)
-
     # ------------------------------------------------------------ generation
 
     def generate(
@@ -167,10 +163,7 @@ class OpenAICompatBackend:
         stop: Sequence[str] = (),
         seed: int = 0,
     ) -> list[list[str]]:
-        if isinstance(prompts, str):
-            raise TypeError("prompts must be a sequence of strings, not one string")
-        validate_sampling(n, temperature, top_p, max_new_tokens)
-        stop = normalize_stop(stop)
+        stop = check_generate_args(prompts, n, temperature, top_p, max_new_tokens, stop)
         started = time.perf_counter()
         usage = TokenUsage(calls=1, prompts=len(prompts))
         greedy = temperature == 0

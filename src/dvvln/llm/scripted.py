@@ -19,7 +19,7 @@ from typing import Callable, Mapping, Optional, Sequence, Union
 
 from dvvln.llm.base import TokenUsage
 from dvvln.llm.choices import normalize_logprobs
-from dvvln.llm.util import cut_at_stop, normalize_stop, row_seed, validate_sampling
+from dvvln.llm.util import check_generate_args, cut_at_stop, row_seed, UsageAccounting
 
 Alternatives = Union[str, Sequence[str], Sequence[tuple[str, float]], Mapping[str, float]]
 Responder = Callable[[str], Alternatives]
@@ -74,7 +74,7 @@ def _truncate_tokens(text: str, max_new_tokens: int) -> str:
     return text[: pieces[max_new_tokens - 1].end()]
 
 
-class ScriptedBackend:
+class ScriptedBackend(UsageAccounting):
     """Rule-driven backend.
 
     ``respond(prompt)`` returns a text, a list of texts (equal weights), a list of
@@ -115,10 +115,6 @@ class ScriptedBackend:
 
         return cls(respond, name=name)
 
-    def _account(self, usage: TokenUsage) -> None:
-        self.last_usage = usage
-        self.usage.add(usage)
-
     def generate(
         self,
         prompts: Sequence[str],
@@ -129,10 +125,7 @@ class ScriptedBackend:
         stop: Sequence[str] = (),
         seed: int = 0,
     ) -> list[list[str]]:
-        if isinstance(prompts, str):
-            raise TypeError("prompts must be a sequence of strings, not one string")
-        validate_sampling(n, temperature, top_p, max_new_tokens)
-        stop = normalize_stop(stop)
+        stop = check_generate_args(prompts, n, temperature, top_p, max_new_tokens, stop)
         started = time.perf_counter()
         usage = TokenUsage(calls=1, prompts=len(prompts))
         results: list[list[str]] = []

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from dvvln.llm.base import prompt_seed
+from dvvln.llm.base import TokenUsage, prompt_seed
 
 
 def row_seed(seed: int, sample_index: int, prompt: str) -> int:
@@ -47,3 +47,22 @@ def validate_sampling(n: int, temperature: float, top_p: float, max_new_tokens: 
         raise ValueError(f"top_p must be in (0, 1], got {top_p}")
     if max_new_tokens < 0:
         raise ValueError(f"max_new_tokens must be >= 0, got {max_new_tokens}")
+
+
+def check_generate_args(prompts, n: int, temperature: float, top_p: float, max_new_tokens: int, stop) -> tuple[str, ...]:
+    """Validate a ``generate`` call the same way in every backend; returns the stop strings."""
+    if isinstance(prompts, str):
+        raise TypeError("prompts must be a sequence of strings, not one string")
+    validate_sampling(n, temperature, top_p, max_new_tokens)
+    return normalize_stop(stop)
+
+
+class UsageAccounting:
+    """Keeps ``usage`` (running totals) and ``last_usage`` (the latest call) in step."""
+
+    usage: TokenUsage
+    last_usage: TokenUsage
+
+    def _account(self, usage: TokenUsage) -> None:
+        self.last_usage = usage
+        self.usage.add(usage)
