@@ -274,6 +274,12 @@ class ClipScorer:
         return weights / weights.sum(axis=1, keepdims=True)
 
 
+def _tiny_vision_config(image_size: int) -> dict:
+    """The 2-layer, 32-wide vision tower shared by the tiny BLIP and CLIP test models."""
+    return dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                image_size=image_size, patch_size=8, projection_dim=32)
+
+
 def build_tiny_blip(out_dir: str | Path, seed: int = 0, image_size: int = 32) -> Path:
     """A random, tiny BLIP captioner (+ processor) saved as safetensors: for tests
     and demos of the captioning path without a download."""
@@ -298,15 +304,7 @@ def build_tiny_blip(out_dir: str | Path, seed: int = 0, image_size: int = 32) ->
         sep_token_id=tokenizer.sep_token_id,
         encoder_hidden_size=32,
     )
-    vision = dict(
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        image_size=image_size,
-        patch_size=8,
-        projection_dim=32,
-    )
+    vision = _tiny_vision_config(image_size)
     config = BlipConfig(text_config=text, vision_config=vision, projection_dim=32)
     model = _seeded(lambda: _peaked(BlipForConditionalGeneration(config)), seed)
     # Keep the random decoder off special tokens so captions are words ([SEP] ends them).
@@ -354,15 +352,7 @@ def build_tiny_clip(out_dir: str | Path, seed: int = 0, image_size: int = 32) ->
         pad_token_id=tokenizer.pad_token_id,
         projection_dim=32,
     )
-    vision = dict(
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        image_size=image_size,
-        patch_size=8,
-        projection_dim=32,
-    )
+    vision = _tiny_vision_config(image_size)
     config = CLIPConfig(text_config=text, vision_config=vision, projection_dim=32)
     model = _seeded(lambda: _peaked(CLIPModel(config)), seed)
     out_dir = Path(out_dir)
