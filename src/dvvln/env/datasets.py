@@ -85,12 +85,11 @@ def _read_json_list(path: Path) -> list:
     return data
 
 
-def load_r2r(path: Path | str) -> list[Episode]:
-    """R2R (and the ``_enc`` variant): one episode per instruction, id ``{path_id}_{j}``."""
-    path = Path(path)
-    episodes = []
+def _route_records(path: Path, id_field: str):
+    """Per JSON record: (record id, scan, path_id, route, heading, instructions), checked
+    field by field. R2R and REVERIE share this shape (one route, several instructions)."""
     for i, record in enumerate(_read_json_list(path)):
-        rid = record.get("path_id", f"#{i}") if isinstance(record, dict) else f"#{i}"
+        rid = record.get(id_field, f"#{i}") if isinstance(record, dict) else f"#{i}"
         scan = _require(record, "scan", str, path, rid)
         path_id = _require(record, "path_id", (int, str), path, rid)
         route = _check_path(_require(record, "path", list, path, rid), path, rid)
@@ -99,15 +98,22 @@ def load_r2r(path: Path | str) -> list[Episode]:
         for j, text in enumerate(instructions):
             if not isinstance(text, str):
                 raise DataFormatError("instructions must be strings", file=path, record=rid, field=f"instructions[{j}]")
-            episodes.append(
-                Episode(
-                    episode_id=f"{path_id}_{j}", dataset="r2r", scan=scan,
-                    start_viewpoint=route[0], start_heading=heading, instruction=text.strip(),
-                    reference_path=route, path_id=str(path_id), goal_viewpoint=route[-1],
-                    max_steps=MAX_STEPS["r2r"], extra={"distance": record.get("distance")},
-                )
-            )
-    return episodes
+        yield record, rid, scan, path_id, route, heading, instructions
+
+
+def load_r2r(path: Path | str) -> list[Episode]:
+    """R2R (and the ``_enc`` variant): one episode per instruction, id ``{path_id}_{j}``."""
+    path = Path(path)
+    return [
+        Episode(
+            episode_id=f"{path_id}_{j}", dataset="r2r", scan=scan,
+            start_viewpoint=route[0], start_heading=heading, instruction=text.strip(),
+            reference_path=route, path_id=str(path_id), goal_viewpoint=route[-1],
+            max_steps=MAX_STEPS["r2r"], extra={"distance": record.get("distance")},
+        )
+        for record, _, scan, path_id, route, heading, instructions in _route_records(path, "path_id")
+        for j, text in enumerate(instructions)
+    ]
 
 
 def _open_text(path: Path):
@@ -154,17 +160,9 @@ def load_reverie(path: Path | str) -> list[Episode]:
     """REVERIE v1 or v2: id ``{path_id}_{objId}_{j}``; the target object decides success."""
     path = Path(path)
     episodes = []
-    for i, record in enumerate(_read_json_list(path)):
-        rid = record.get("id", f"#{i}") if isinstance(record, dict) else f"#{i}"
-        scan = _require(record, "scan", str, path, rid)
-        path_id = _require(record, "path_id", (int, str), path, rid)
+    for record, rid, scan, path_id, route, heading, instructions in _route_records(path, "id"):
         obj_id = _require(record, "objId", (int, str), path, rid)
-        route = _check_path(_require(record, "path", list, path, rid), path, rid)
-        heading = float(_require(record, "heading", (int, float), path, rid))
-        instructions = _require(record, "instructions", list, path, rid)
         for j, text in enumerate(instructions):
-            if not isinstance(text, str):
-                raise DataFormatError("instructions must be strings", file=path, record=rid, field=f"instructions[{j}]")
             episodes.append(
                 Episode(
                     episode_id=f"{path_id}_{obj_id}_{j}", dataset="reverie", scan=scan,
