@@ -26,7 +26,7 @@ def test_heading_follows_the_move(line_world):
     assert right.direction == "turn right"
     env.step({0: right.letter})
     assert env.states[0].heading == pytest.approx(math.pi / 2)
-    assert env.states[0].history == ["go forward to an area with no caption", "turn right to an area with no caption"]
+    assert env.states[0].history == ["go forward to <an area with no caption>", "turn right to <an area with no caption>"]
     env.step({0: "A"})
     assert env.states[0].done and env.states[0].ended_by == "agent"
     assert [p[0] for p in env.trajectories()["7_0"]] == ["A", "B", "E"]

@@ -129,3 +129,54 @@ def test_lora_round_trip(tmp_path, tiny_dir):
     merged, tok = load_causal_lm(None, adapter=out)
     assert torch.allclose(logits_of(merged, tok), expected, atol=1e-5)
     assert not torch.allclose(expected, logits_of(*load_causal_lm(tiny_dir)), atol=1e-3)
+
+
+def _perturbed_normbias_adapter(tiny_dir, out):
+    model, tokenizer = load_causal_lm(tiny_dir)
+    apply_normbias(model)
+    generator = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if name in set(normbias_parameter_names(model)):
+                param.add_(torch.randn(param.shape, generator=generator) * 0.1)
+    return model, tokenizer, save_normbias_adapter(model, out, base_model=str(tiny_dir))
+
+
+def test_merged_export_is_a_plain_checkpoint_with_the_same_outputs(tmp_path, tiny_dir):
+    """What vLLM and other engines load: one safetensors checkpoint, same logits."""
+    from dvvln.llm.adapters import export_merged_model, merged_model_key
+
+    model, tokenizer, adapter = _perturbed_normbias_adapter(tiny_dir, tmp_path / "adapter")
+    merged = export_merged_model(None, adapter, tmp_path / "merged")
+    assert (merged / "model.safetensors").is_file() and not list(merged.glob("*.bin"))
+    assert not (merged / "adapter_config.json").exists()
+    config = json.loads((merged / "config.json").read_text())
+    assert config["attention_bias"] is True and config["mlp_bias"] is True
+    plain, tok = load_causal_lm(merged)  # no adapter: the biases are part of the model
+    assert torch.equal(logits_of(plain, tok), logits_of(model, tokenizer))
+    # the cache key follows the adapter's bytes
+    key = merged_model_key(None, adapter)
+    assert key == merged_model_key(None, adapter)
+    _, _, other = _perturbed_normbias_adapter(tiny_dir, tmp_path / "other")
+    (other / "adapter_config.json").write_text((other / "adapter_config.json").read_text() + " ")
+    assert merged_model_key(None, other) != key
+
+
+def test_merged_export_of_lora(tmp_path, tiny_dir):
+    from peft import LoraConfig, get_peft_model
+
+    from dvvln.llm.adapters import export_merged_model
+
+    model, tokenizer = load_causal_lm(tiny_dir)
+    peft_model = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"]))
+    with torch.no_grad():
+        for name, param in peft_model.named_parameters():
+            if "lora_B" in name:
+                param.fill_(0.05)
+    peft_model.eval()
+    expected = logits_of(peft_model, tokenizer)
+    adapter = save_lora_adapter(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
+    merged = export_merged_model(None, adapter, tmp_path / "merged")
+    plain, tok = load_causal_lm(merged)
+    assert torch.allclose(logits_of(plain, tok), expected, atol=1e-5)
+    assert not any("lora" in name for name, _ in plain.named_parameters())

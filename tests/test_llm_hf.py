@@ -210,3 +210,42 @@ def test_sampling_frequencies_follow_the_model(backend):
     for text in top:
         p = expected[text]
         assert abs(seen[text] / draws - p) < 4 * (p * (1 - p) / draws) ** 0.5 + 1e-3, (text, p, seen[text])
+
+
+SHARED_HEAD = (
+    "Check a navigation decision. Input: Instruction: Walk past the sofa, turn left at the "
+    "kitchen and stop by the stairs. Observation: [A. stop, B. go forward to <a sofa>] Candidate:"
+)
+SHARED_PROMPTS = [SHARED_HEAD + tail for tail in (" B. Answer:", " A. Is it? Answer:", " C, the long one. Answer:")] + [
+    "Navigate a house: a different prompt with no shared head at all. Output:",
+    "Check a navigation decision. Input: Instruction: Go up the stairs. Answer:",
+]
+
+
+def test_shared_prefix_lengths():
+    from dvvln.llm.hf import shared_prefix_lengths
+
+    rows = [[1, 2, 3, 4, 5], [1, 2, 3, 9], [7, 8], [1, 2, 3, 4, 5, 6], [7, 8, 9]]
+    assert shared_prefix_lengths(rows, min_shared=2) == [4, 3, 0, 5, 2]
+    # a prompt that is a prefix of another keeps one token of its own; short overlaps are ignored
+    assert shared_prefix_lengths(rows, min_shared=3) == [4, 3, 0, 5, 0]
+    assert shared_prefix_lengths([[1, 2, 3]], min_shared=1) == [0]
+
+
+def test_shared_prefix_prefill_gives_the_same_texts_and_probabilities(tiny_dir):
+    """Prefilling a shared head once must not change what the model computes."""
+    sharing = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, batch_size=16)
+    plain = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, batch_size=16)
+    plain.prefix_sharing = False
+    assert sharing.generate(SHARED_PROMPTS, max_new_tokens=10) == plain.generate(SHARED_PROMPTS, max_new_tokens=10)
+    assert sharing.last_usage.cached_prompt_tokens > 0
+    assert plain.last_usage.cached_prompt_tokens == 0
+    kwargs = dict(n=3, temperature=1.0, top_p=0.9, max_new_tokens=6, seed=5)
+    assert sharing.generate(SHARED_PROMPTS, **kwargs) == plain.generate(SHARED_PROMPTS, **kwargs)
+    choices = [[" True", " False"]] * len(SHARED_PROMPTS)
+    shared_probs = sharing.score_choices_batch(SHARED_PROMPTS, choices)
+    plain_probs = plain.score_choices_batch(SHARED_PROMPTS, choices)
+    assert sum(shared_probs, []) == pytest.approx(sum(plain_probs, []), abs=1e-5)
+    # and the same as each prompt alone
+    assert [sharing.generate([p], max_new_tokens=10)[0] for p in SHARED_PROMPTS] == plain.generate(
+        SHARED_PROMPTS, max_new_tokens=10)

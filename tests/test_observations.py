@@ -69,13 +69,13 @@ def test_observation_options_navgpt(line_world):
     obs = builder.observe(graph, "B", heading=0.0)
     texts = [o.text for o in obs.options]
     assert texts[0] == "A. stop"
-    assert texts[1:] == ["B. go forward to sector 0 view", "C. turn right to sector 2 view", "D. go back to sector 4 view"]
+    assert texts[1:] == ["B. go forward to <sector 0 view>", "C. turn right to <sector 2 view>", "D. go back to <sector 4 view>"]
     assert obs.text().startswith("[A. stop, B. go forward")
     assert obs.missing_captions == 0
     # facing east the same neighbours read differently
     obs = builder.observe(graph, "B", heading=math.pi / 2)
     assert [o.action_text for o in obs.options[1:]] == [
-        "turn left to sector 0 view", "go forward to sector 2 view", "turn right to sector 4 view",
+        "turn left to <sector 0 view>", "go forward to <sector 2 view>", "turn right to <sector 4 view>",
     ]
     full = ObservationBuilder(NavGPTCaptions(line_world, summarized=False)).observe(graph, "B", 0.0)
     assert full.options[1].caption == "sector 0 view"
@@ -112,3 +112,14 @@ def test_captions_are_shortened_consistently(line_world):
     assert obs.options[1].caption == "a long caption number"
     whole = ObservationBuilder(NavGPTCaptions(line_world)).observe(graph, "B", 0.0)
     assert whole.options[1].caption == "a long caption number 0 with many words, too many to keep"
+
+
+def test_captions_cannot_read_as_option_letters():
+    """A caption "A bedroom ..." after "go back to" used to read like option A."""
+    from dvvln.env.observations import Option, _clean_caption
+
+    assert _clean_caption("A bedroom with a bed.") == "a bedroom with a bed"
+    assert _clean_caption("TV on a wall") == "TV on a wall"
+    assert _clean_caption("  An  office ") == "an office"
+    option = Option(letter="D", viewpoint="x", direction="go back", caption=_clean_caption("A bedroom"))
+    assert option.text == "D. go back to <a bedroom>"

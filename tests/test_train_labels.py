@@ -101,11 +101,11 @@ def test_labels_follow_the_reference_path(caption_world, spacy_extractor):
     assert sorted(cot) == [("1_0", 0), ("1_0", 1), ("1_0", 2), ("1_0", 3), ("2_0", 0), ("2_0", 1), ("2_0", 2)]
     # geometry: at B facing -x (arrived from E), A is on the left, C on the right, E behind
     assert cot[("2_0", 1)]["gt_letter"] == "C"
-    assert "C. turn right to a kitchen with a table" in cot[("2_0", 1)]["prompt"]
+    assert "C. turn right to <a kitchen with a table>" in cot[("2_0", 1)]["prompt"]
     assert [cot[("1_0", t)]["landmark"] for t in range(4)] == ["sofa", "kitchen", "wooden door", "bedroom"]
     assert cot[("1_0", 3)]["gt_letter"] == "A"
     assert cot[("1_0", 3)]["target"] == " Prediction: bedroom. View match: A supports the prediction. Action: A."
-    assert "History: Step 1. go forward to a hallway with a grey sofa. Step 2. go forward to a kitchen with a table." in cot[("1_0", 2)]["prompt"]
+    assert "History: Step 1. go forward to <a hallway with a grey sofa>. Step 2. go forward to <a kitchen with a table>." in cot[("1_0", 2)]["prompt"]
     tasks = {r["task"] for r in records}
     assert tasks == {"pred", "vm", "act", "cot"}
     act = [r for r in records if r["task"] == "act" and r["episode_id"] == "2_0" and r["step"] == 1][0]

@@ -14,7 +14,7 @@ from dvvln.cli.common import DataOption, data_root_or_exit
 SelectorOpt = typer.Option("dual", "--selector", help="greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive.")
 AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world), an adapter directory from dvvln train, or none.")
 ModelOpt = typer.Option(None, "--model", help="Model directory or GGUF file (default: the embedded SmolLM2-135M); the model name for --backend openai.")
-BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers) or openai (any OpenAI-compatible server, e.g. vllm serve).")
+BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers), vllm (in-process vLLM, the [vllm] extra) or openai (any OpenAI-compatible server, e.g. vllm serve).")
 BaseUrlOpt = typer.Option(None, "--base-url", help="Server URL for --backend openai, e.g. http://127.0.0.1:8000/v1.")
 OutOpt = typer.Option(..., "--out", help="Output directory (results.jsonl, submission.json, metrics.json); runs resume here.")
 DatasetOpt = typer.Option("r2r", "--dataset", help="r2r, rxr or reverie.")
@@ -59,7 +59,7 @@ def _backend(backend, model, adapter, base_url, threads):
 
     try:
         return make_backend(backend, model=model, adapter=adapter, base_url=base_url, threads=threads)
-    except (FileNotFoundError, ValueError) as error:
+    except (FileNotFoundError, ValueError, ImportError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
 

@@ -160,6 +160,23 @@ def build_cache(force: bool = typer.Option(False, "--force", help="Rebuild even 
     typer.echo(str(path))
 
 
+def merge(
+    adapter: str = typer.Option(..., "--adapter", help="Shipped adapter name (world, r2r) or adapter directory."),
+    out: Path = typer.Option(..., "--out", help="Output directory for the merged safetensors checkpoint."),
+    model: Optional[str] = ModelOpt,
+) -> None:
+    """Merge an adapter into its base model as one plain checkpoint, for engines that
+    load only whole models (`vllm serve OUT`, SGLang, llama.cpp's converter)."""
+    from dvvln.eval.setup import resolve_adapter
+    from dvvln.llm.adapters import ModelLoadError, export_merged_model
+
+    try:
+        path = export_merged_model(model, resolve_adapter(adapter), out)
+    except (ModelLoadError, FileNotFoundError, ValueError, OSError) as error:
+        _fail(error)
+    typer.echo(str(path))
+
+
 def caption(
     images: Path = typer.Option(..., "--images", help="Folder of view images named <scan>_<vp>_<ix>.jpg|png (36 per viewpoint)."),
     model: Path = typer.Option(..., "--model", help="Local BLIP captioning model directory (safetensors)."),
@@ -196,5 +213,6 @@ def register(app: typer.Typer) -> None:
     model_app.command("generate")(generate)
     model_app.command("score")(score)
     model_app.command("build-cache")(build_cache)
+    model_app.command("merge")(merge)
     app.add_typer(model_app, name="model")
     app.command("caption")(caption)

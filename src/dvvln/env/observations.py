@@ -209,8 +209,14 @@ class NavGPTObjects:
 
 
 def _clean_caption(text: str) -> str:
-    text = " ".join(text.split()).strip()
-    return text.rstrip(".")
+    """One line, no final period, and a lower-case first word (unless it is an acronym
+    such as "TV"), so a caption that starts with "A bedroom" never reads as option A."""
+    text = " ".join(text.split()).strip().rstrip(".")
+    if len(text) >= 2 and text[0].isupper() and not text[1].isupper():
+        text = text[0].lower() + text[1:]
+    elif len(text) == 1:
+        text = text.lower()
+    return text
 
 
 def caption_source(root: Path | str, layout_name: str = "navgpt-summarized") -> CaptionSource:
@@ -253,7 +259,7 @@ class Option:
     def action_text(self) -> str:
         if self.is_stop:
             return "stop"
-        return f"{self.direction} to {self.caption}"
+        return f"{self.direction} to <{self.caption}>"
 
     @property
     def text(self) -> str:

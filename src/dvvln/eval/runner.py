@@ -27,9 +27,16 @@ from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
 
 RESULTS = "results.jsonl"
-COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens")
+COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens",
+             "cached_prompt_tokens")
 SUBMISSION = "submission.json"
 METRICS = "metrics.json"
+
+
+def _cost_counters(usage) -> tuple:
+    """The running values behind COST_KEYS, in that order."""
+    return (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens,
+            usage.scored_tokens, getattr(usage, "cached_prompt_tokens", 0))
 
 
 def read_results(path: Path) -> dict[str, dict]:
@@ -135,9 +142,9 @@ class EvalRunner:
                                        env.states[i].episode.instruction, env.observe(i), env.states[i].history)
                 for i in active
             ]
-            before = (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens, usage.scored_tokens)
+            before = _cost_counters(usage)
             decisions = self.navigator.decide(contexts)
-            after = (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens, usage.scored_tokens)
+            after = _cost_counters(usage)
             # a lock-step phase serves every active episode: its cost is shared equally
             share = [(b - a) / len(active) for a, b in zip(before, after)]
             for i, context, decision in zip(active, contexts, decisions):
@@ -200,7 +207,7 @@ class EvalRunner:
         costed_decisions = sum(r["decisions"] for r in costed)
         if costed_decisions:
             metrics["cost_per_decision"] = {
-                key: round(sum(r["cost"][key] for r in costed) / costed_decisions, 5) for key in COST_KEYS
+                key: round(sum(r["cost"].get(key, 0.0) for r in costed) / costed_decisions, 5) for key in COST_KEYS
             }
         atomic_write_json(self.out_dir / METRICS, metrics)
         return metrics

@@ -116,8 +116,9 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
 
 def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
                  base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
-    """Backends by name: ``hf`` (local transformers, default the embedded SmolLM2) and
-    ``openai`` (any OpenAI-compatible server: vLLM serve, SGLang, llama.cpp, dvvln serve)."""
+    """Backends by name: ``hf`` (local transformers, default the embedded SmolLM2),
+    ``vllm`` (in-process vLLM, optional extra) and ``openai`` (any OpenAI-compatible
+    server: vLLM serve, SGLang, llama.cpp, dvvln serve)."""
     adapter_path = resolve_adapter(adapter)
     if kind == "hf":
         from dvvln.llm.hf import HFBackend
@@ -129,4 +130,8 @@ def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optiona
         if base_url is None:
             raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
         return OpenAICompatBackend(base_url=base_url, model=model or "default", **options)
-    raise ValueError(f"unknown backend {kind!r}: use hf or openai")
+    if kind == "vllm":
+        from dvvln.llm.vllm_backend import VLLMBackend
+
+        return VLLMBackend(model or "embedded", adapter=adapter_path, **options)
+    raise ValueError(f"unknown backend {kind!r}: use hf, vllm or openai")

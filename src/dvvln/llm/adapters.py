@@ -480,3 +480,30 @@ def count_parameters(model: nn.Module) -> int:
         seen.add(id(param))
         total += param.numel()
     return total
+
+
+def merged_model_key(model_path: str | Path | None, adapter: str | Path) -> str:
+    """A short digest of (base name, adapter files): the cache name of a merge."""
+    import hashlib
+
+    adapter_dir = Path(adapter)
+    digest = hashlib.sha256(str(model_path or "adapter-base").encode())
+    for path in sorted(p for p in adapter_dir.iterdir() if p.is_file()):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return f"{adapter_dir.name}-{digest.hexdigest()[:16]}"
+
+
+def export_merged_model(model_path: str | Path | None, adapter: str | Path, out_dir: str | Path) -> Path:
+    """Write base + adapter as one plain safetensors checkpoint (with its tokenizer),
+    atomically: what engines without dvvln's adapter formats (vLLM, llama.cpp
+    converters, SGLang) load. LoRA is merged into the weights; normBias keeps its
+    biases under ``attention_bias``/``mlp_bias``, which Llama loaders read."""
+    model, tokenizer = load_causal_lm(model_path, adapter=adapter, dtype="fp32", device="cpu", merge_lora=True)
+    forget_gguf_quantization(model)
+    with atomic_directory(out_dir) as scratch:
+        model.save_pretrained(scratch, safe_serialization=True)
+        tokenizer.save_pretrained(scratch)
+        (scratch / "dvvln_merged.json").write_text(json.dumps(
+            {"base_model": str(model_path or "adapter base"), "adapter": str(adapter)}, indent=2) + "\n")
+    return Path(out_dir)

@@ -22,6 +22,8 @@ class TokenUsage:
     generated_tokens: int = 0
     scored_tokens: int = 0
     seconds: float = 0.0
+    #: Prompt tokens served from a head prefilled once for several prompts (HF backend).
+    cached_prompt_tokens: int = 0
 
     def add(self, other: "TokenUsage") -> None:
         self.calls += other.calls
@@ -30,6 +32,7 @@ class TokenUsage:
         self.generated_tokens += other.generated_tokens
         self.scored_tokens += other.scored_tokens
         self.seconds += other.seconds
+        self.cached_prompt_tokens += other.cached_prompt_tokens
 
     def as_dict(self) -> dict:
         return {
@@ -39,6 +42,7 @@ class TokenUsage:
             "generated_tokens": self.generated_tokens,
             "scored_tokens": self.scored_tokens,
             "seconds": round(self.seconds, 4),
+            "cached_prompt_tokens": self.cached_prompt_tokens,
         }
 
 

@@ -32,7 +32,7 @@ from dvvln.llm.adapters import (
     resolve_device,
 )
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.util import check_generate_args, cut_at_stop, row_seed, UsageAccounting
+from dvvln.llm.util import check_generate_args, common_prefix_length, cut_at_stop, row_seed, UsageAccounting
 
 
 @lru_cache(maxsize=1)
@@ -46,12 +46,29 @@ def cpu_has_fast_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def common_prefix_length(a: Sequence[int], b: Sequence[int]) -> int:
-    length = min(len(a), len(b))
-    for index in range(length):
-        if a[index] != b[index]:
-            return index
-    return length
+MIN_SHARED_PREFIX = 16
+"""Tokens two prompts must share before their common prefix is prefilled once."""
+
+
+def shared_prefix_lengths(sequences: Sequence[Sequence[int]], min_shared: int = MIN_SHARED_PREFIX) -> list[int]:
+    """Per sequence, how many leading tokens it shares with its most similar sibling
+    (0 when under ``min_shared``), capped so at least one token of its own remains.
+
+    The verifier prompts of one decision differ only after the instruction, the
+    observation and the history, so this finds that shared head. After a
+    lexicographic sort a sequence's longest common prefix with any other is the one
+    with a neighbour, which keeps this O(n log n).
+    """
+    order = sorted(range(len(sequences)), key=lambda i: list(sequences[i]))
+    shared = [0] * len(sequences)
+    for left, right in zip(order, order[1:]):
+        length = common_prefix_length(sequences[left], sequences[right])
+        shared[left] = max(shared[left], length)
+        shared[right] = max(shared[right], length)
+    for index, seq in enumerate(sequences):
+        length = min(shared[index], len(seq) - 1)
+        shared[index] = length if length >= min_shared else 0
+    return shared
 
 
 def _new_cache(model):
@@ -158,6 +175,9 @@ class HFBackend(UsageAccounting):
             eos.add(int(tokenizer.eos_token_id))
         self._eos = eos
         self._max_positions = int(getattr(model.config, "max_position_embeddings", 1 << 30))
+        #: Prefill a head shared by several prompts once (see ``_prefill``).
+        self.prefix_sharing = True
+        self._cached_in_call = 0  # prompt tokens served by shared heads in the current call
 
     # ------------------------------------------------------------------ helpers
 
@@ -174,6 +194,7 @@ class HFBackend(UsageAccounting):
             "threads": torch.get_num_threads(),
             "vocab_size": len(self.tokenizer),
             "max_positions": self._max_positions,
+            "prefix_sharing": self.prefix_sharing,
         }
         if self.adapter is not None:
             data["adapter"] = self.adapter
@@ -223,23 +244,34 @@ class HFBackend(UsageAccounting):
         positions = (mask.cumsum(-1) - 1).clamp(min=0)
         return ids.to(self.device), mask.to(self.device), positions.to(self.device)
 
-    def _chunks(self, lengths: Sequence[int], rows_per_item: int) -> list[list[int]]:
-        """Indices grouped longest-first into batches that respect both limits."""
-        order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
+    def _chunks(self, lengths: Sequence[int], rows_per_item: int,
+                order: Optional[Sequence[int]] = None) -> list[list[int]]:
+        """Indices grouped (longest-first unless ``order`` is given) into batches
+        that respect both limits."""
+        if order is None:
+            order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
         items_per_batch = max(1, self.batch_size // rows_per_item)
         chunks: list[list[int]] = []
         current: list[int] = []
+        width = 0
         for index in order:
-            width = lengths[current[0]] if current else lengths[index]
             too_many = len(current) >= items_per_batch
-            too_big = current and (len(current) + 1) * width > self.max_batch_tokens
+            too_big = current and (len(current) + 1) * max(width, lengths[index]) > self.max_batch_tokens
             if too_many or too_big:
                 chunks.append(current)
-                current = []
+                current, width = [], 0
             current.append(index)
+            width = max(width, lengths[index])
         if current:
             chunks.append(current)
         return chunks
+
+    def _sharing_order(self, encoded: Sequence[Sequence[int]]) -> Optional[list[int]]:
+        """Lexicographic token order when some prompts share a head, so they land in
+        the same batch; None (longest-first) otherwise."""
+        if not self.prefix_sharing or not any(shared_prefix_lengths(encoded)):
+            return None
+        return sorted(range(len(encoded)), key=lambda i: (list(encoded[i]), i))
 
     # --------------------------------------------------------------- generation
 
@@ -272,9 +304,11 @@ class HFBackend(UsageAccounting):
         reasons: list[list[str]] = [[] for _ in prompts]
         # One autocast scope for the whole call: its cache then holds the bf16 copies
         # of the weights across decode steps instead of re-casting them every step.
+        self._cached_in_call = 0
         with self._precision():
             self._generate_chunks(prompts, encoded, samples, seed, temperature, top_p,
                                   max_new_tokens, stop, usage, results, reasons)
+        usage.cached_prompt_tokens = self._cached_in_call
         if greedy and n > 1:
             results = [row * n for row in results]
             reasons = [row * n for row in reasons]
@@ -286,7 +320,8 @@ class HFBackend(UsageAccounting):
 
     def _generate_chunks(self, prompts, encoded, samples, seed, temperature, top_p,
                          max_new_tokens, stop, usage, results, reasons) -> None:
-        for chunk in self._chunks([len(ids) for ids in encoded], samples):
+        order = self._sharing_order(encoded)
+        for chunk in self._chunks([len(ids) for ids in encoded], samples, order):
             seeds = [row_seed(seed, j, prompts[i]) for i in chunk for j in range(samples)]
             texts, finished, generated = self._decode_batch(
                 [encoded[i] for i in chunk], samples, seeds, temperature, top_p, max_new_tokens, stop
@@ -311,10 +346,7 @@ class HFBackend(UsageAccounting):
         rows = len(prompt_ids) * samples
         if max_new_tokens == 0:
             return [""] * rows, ["length"] * rows, 0
-        ids, mask, positions = self._left_pad(prompt_ids)
-        cache = _new_cache(self.model)
-        logits = self._forward(ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
-        next_position = positions[:, -1:] + 1
+        cache, logits, mask, next_position = self._prefill(prompt_ids)
         if samples > 1:
             cache.batch_repeat_interleave(samples)
             logits = logits.repeat_interleave(samples, dim=0)
@@ -363,6 +395,50 @@ class HFBackend(UsageAccounting):
             text = self.tokenizer.decode(outputs[row], skip_special_tokens=True)
             texts.append(cut_at_stop(text, stop)[0])
         return texts, finished, generated
+
+    def _prefill(self, prompt_ids: list[list[int]]):
+        """KV cache, last-position logits, attention mask and next positions for a
+        batch of prompts.
+
+        When prompts share a head (``shared_prefix_lengths``), each distinct head is
+        prefilled once and its cache rows are copied to the prompts that share it;
+        only the tails are computed per prompt. A row is then
+        ``[pad][head][pad][tail]``: the mask skips both pads and positions count
+        only real tokens, so the model sees the same sequence as in one pass.
+        """
+        shared = shared_prefix_lengths(prompt_ids) if self.prefix_sharing else [0] * len(prompt_ids)
+        heads: dict[tuple[int, ...], int] = {}
+        for ids, length in zip(prompt_ids, shared):
+            if length:
+                heads.setdefault(tuple(ids[:length]), len(heads))
+        if len(heads) == 0 or len(heads) == len(prompt_ids) or min(len(ids) for ids in prompt_ids) < 2:
+            ids, mask, positions = self._left_pad(prompt_ids)
+            cache = _new_cache(self.model)
+            logits = self._forward(ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
+            return cache, logits, mask, positions[:, -1:] + 1
+        # prompts without a shared head keep all but their last token as a head of their own
+        row_heads, tails = [], []
+        head_rows = [list(head) for head in heads]
+        for ids, length in zip(prompt_ids, shared):
+            if length:
+                row_heads.append(heads[tuple(ids[:length])])
+            else:
+                row_heads.append(len(head_rows))
+                head_rows.append(list(ids[:-1]))
+                length = len(ids) - 1
+            tails.append(list(ids[length:]))
+        head_ids, head_mask, head_positions = self._left_pad(head_rows)
+        cache = _new_cache(self.model)
+        self._forward(head_ids, head_mask, head_positions, cache, logits_to_keep=1)
+        expand = torch.tensor(row_heads, dtype=torch.long, device=self.device)
+        cache.batch_select_indices(expand)
+        tail_ids, tail_mask, _ = self._left_pad(tails)
+        mask = torch.cat([head_mask[expand], tail_mask], dim=1)
+        positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, -tail_ids.shape[1]:]
+        logits = self._forward(tail_ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
+        self._cached_in_call += sum(len(ids) for ids in prompt_ids) - sum(len(t) for t in tails) - sum(
+            len(row) for row in head_rows)
+        return cache, logits, mask, positions[:, -1:] + 1
 
     def _hit_stop(self, tokens: list[int], stop: tuple[str, ...]) -> bool:
         text = self.tokenizer.decode(tokens, skip_special_tokens=True)
@@ -477,7 +553,9 @@ class HFBackend(UsageAccounting):
         if fast:
             started = time.perf_counter()
             usage = TokenUsage(calls=1, prompts=len(fast))
-            chunks = self._chunks([len(context) for _, context, _ in fast], 1)
+            self._cached_in_call = 0
+            contexts = [context for _, context, _ in fast]
+            chunks = self._chunks([len(context) for context in contexts], 1, self._sharing_order(contexts))
             with self._precision():
                 for chunk in chunks:
                     batch = [fast[k] for k in chunk]
@@ -487,6 +565,7 @@ class HFBackend(UsageAccounting):
                         results[index] = torch.softmax(values, dim=0).tolist()
             usage.prompt_tokens = sum(len(context) for _, context, _ in fast)
             usage.scored_tokens = sum(len(tokens) for _, _, tokens in fast)
+            usage.cached_prompt_tokens = self._cached_in_call
             usage.seconds = time.perf_counter() - started
             self._account(usage)
         if slow:
@@ -550,6 +629,5 @@ class HFBackend(UsageAccounting):
 
     @torch.no_grad()
     def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
-        ids, mask, positions = self._left_pad(contexts)
-        logits = self._forward(ids, mask, positions, None, logits_to_keep=1)[:, -1, :]
+        _, logits, _, _ = self._prefill(contexts)
         return list(torch.log_softmax(logits, dim=-1).cpu())

@@ -15,6 +15,14 @@ def row_seed(seed: int, sample_index: int, prompt: str) -> int:
     return prompt_seed(seed, prompt, sample_index)
 
 
+def common_prefix_length(a: Sequence[int], b: Sequence[int]) -> int:
+    length = min(len(a), len(b))
+    for index in range(length):
+        if a[index] != b[index]:
+            return index
+    return length
+
+
 def cut_at_stop(text: str, stop: Sequence[str]) -> tuple[str, bool]:
     """Text before the earliest stop string, and whether one was found."""
     cut = len(text)
