@@ -1,24 +1,50 @@
 """Wall time of a dual decision relative to a greedy one, on the same backend and the
-same episodes, in one process (target: dual <= 2x greedy).
+same decisions, in one process (target: dual <= 2x greedy).
 
     python benchmarks/bench_decision.py --data DIR --split val_unseen --adapter world --episodes 8
 
-Prints per-decision seconds for greedy, dual, dual-ev and dual-adaptive and their ratio
-to greedy, with how many decisions were verified or skipped (all samples agreed).
-``--sharing both`` (the default) runs every mode twice, with the HF backend's shared
-prompt-head prefill on and off, so the saving of prefix reuse is measured in the same
-process; ratios are always against greedy with sharing on.
+Same decisions: every mode decides the identical contexts -- the states along the
+episodes' reference paths (instruction, observation, history of expert moves) -- in
+the same lock-step batches of ``--batch`` contexts, so trajectories that differ by mode
+(a mode that stops early has fewer, cheaper decisions) cannot skew the ratio. Modes are
+run interleaved, ``--rounds`` times, and the per-mode median is reported.
+
+``--sharing both`` also runs each mode with the HF backend's shared prompt-head
+prefill turned off, to show what prefix reuse saves; ratios are against greedy with
+sharing on. ``--episodes-mode`` adds the end-to-end measure (whole episodes, s per
+decision actually taken).
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 from pathlib import Path
 
+from dvvln.env.nav_env import NavEnv
 from dvvln.eval.experiments import run_one
-from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend
+from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
+
+
+def reference_contexts(data, navigator) -> list:
+    """Decision contexts along the reference paths (one per step, stop included)."""
+    env = NavEnv(data.episodes, data.graphs, data.observer)
+    contexts = []
+    while not env.all_done:
+        actions = {}
+        for i in env.active:
+            state = env.states[i]
+            observation = env.observe(i)
+            contexts.append(navigator.context(state.episode.episode_id, state.moves, state.episode.instruction,
+                                              observation, state.history))
+            path = state.episode.reference_path
+            nxt = path[state.moves + 1] if state.moves + 1 < len(path) else None
+            option = observation.option_for_viewpoint(nxt) or observation.option_for_viewpoint(None)
+            actions[i] = option.letter
+        env.step(actions)
+    return contexts
 
 
 def main() -> None:
@@ -29,9 +55,12 @@ def main() -> None:
     parser.add_argument("--adapter", default="none")
     parser.add_argument("--model", default=None)
     parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--batch", type=int, default=8, help="contexts decided together (lock-step width)")
+    parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--sharing", choices=("both", "on", "off"), default="both")
+    parser.add_argument("--sharing", choices=("both", "on", "off"), default="on")
+    parser.add_argument("--episodes-mode", action="store_true", help="also time whole episodes")
     args = parser.parse_args()
 
     from dvvln.env.data_root import resolve_data_root
@@ -40,28 +69,55 @@ def main() -> None:
     settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=1)
     data = load_eval_data(root, settings)
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
-    rows = {}
     variants = {"both": (True, False), "on": (True,), "off": (False,)}[args.sharing]
-    with tempfile.TemporaryDirectory() as tmp:
-        for mode in args.modes.split(","):
+    modes = args.modes.split(",")
+    contexts = reference_contexts(data, make_navigator(backend, settings))
+    batches = [contexts[i:i + args.batch] for i in range(0, len(contexts), args.batch)]
+    timings: dict[str, list[float]] = {}
+    details: dict[str, dict] = {}
+    for _ in range(args.rounds):
+        for mode in modes:
             for sharing in variants:
                 backend.prefix_sharing = sharing
                 settings.selector = mode
                 label = mode if sharing else f"{mode} (no reuse)"
-                before = backend.usage.cached_prompt_tokens
+                navigator = make_navigator(backend, settings)
+                before_calls, before_cached = backend.usage.calls, backend.usage.cached_prompt_tokens
                 begin = time.perf_counter()
-                metrics = run_one(backend, data, settings, Path(tmp) / label.replace(" ", "_"))
-                seconds = time.perf_counter() - begin
+                for batch in batches:
+                    navigator.decide(batch)
+                timings.setdefault(label, []).append((time.perf_counter() - begin) / len(contexts))
+                counts = navigator.counts
+                details[label] = {
+                    "calls": (backend.usage.calls - before_calls) / len(contexts),
+                    "cached": backend.usage.cached_prompt_tokens - before_cached,
+                    "verified": counts.get("verified_decisions", 0), "agreed": counts.get("skipped_verification", 0),
+                }
+    backend.prefix_sharing = True
+    base = statistics.median(timings[modes[0] if "greedy" not in modes else "greedy"])
+    print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
+          f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")
+    print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'calls/dec':>9} {'verified':>8} {'agreed':>7} "
+          f"{'reused tok':>10}")
+    for label, values in timings.items():
+        per = statistics.median(values)
+        d = details[label]
+        print(f"{label:<24} {per:>10.3f} {per / base:>8.2f}x {d['calls']:>9.2f} {d['verified']:>8} {d['agreed']:>7} "
+              f"{d['cached']:>10}")
+    if args.episodes_mode:
+        print("\nwhole episodes (trajectories differ by mode):")
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = {}
+            for mode in modes:
+                settings.selector = mode
+                begin = time.perf_counter()
+                metrics = run_one(backend, data, settings, Path(tmp) / mode)
                 decisions = metrics["navigator_counts"].get("decisions", 0)
-                cached = backend.usage.cached_prompt_tokens - before
-                rows[label] = (seconds / max(decisions, 1), decisions, metrics["decision_flags"], metrics["SR"], cached)
-    base = rows.get("greedy", next(iter(rows.values())))[0]
-    print(f"backend {backend.name}; {len(data.episodes)} episodes of {args.dataset}/{args.split}; K=4 P=4 R=1")
-    print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'decisions':>9} {'verified':>8} {'agreed':>7} "
-          f"{'SR':>6} {'reused tok':>10}")
-    for mode, (per, decisions, flags, sr, cached) in rows.items():
-        print(f"{mode:<24} {per:>10.3f} {per / base:>8.2f}x {decisions:>9} {flags.get('verified', 0):>8} "
-              f"{flags.get('skipped_verification', 0):>7} {sr:>6.1f} {cached:>10}")
+                rows[mode] = ((time.perf_counter() - begin) / max(decisions, 1), decisions, metrics["SR"])
+        first = rows.get("greedy", next(iter(rows.values())))[0]
+        for mode, (per, decisions, sr) in rows.items():
+            print(f"{mode:<24} {per:>10.3f} {per / first:>8.2f}x {decisions:>9} decisions  SR {sr:.1f}")
+
 
 if __name__ == "__main__":
     main()

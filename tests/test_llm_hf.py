@@ -246,6 +246,24 @@ def test_shared_prefix_prefill_gives_the_same_texts_and_probabilities(tiny_dir):
     shared_probs = sharing.score_choices_batch(SHARED_PROMPTS, choices)
     plain_probs = plain.score_choices_batch(SHARED_PROMPTS, choices)
     assert sum(shared_probs, []) == pytest.approx(sum(plain_probs, []), abs=1e-5)
+    continuations = [" go", " True", " up the stairs", " a", " False"]
+    assert sharing.score(SHARED_PROMPTS, continuations) == pytest.approx(plain.score(SHARED_PROMPTS, continuations), abs=1e-4)
+    assert sharing.last_usage.cached_prompt_tokens > 0
+    # one prompt, several multi-token continuations: the head must stop before the scored part
+    same = [SHARED_PROMPTS[0]] * 3
+    options = [" go up the stairs", " go down", " stop here now"]
+    assert sharing.score(same, options) == pytest.approx(plain.score(same, options), abs=1e-4)
     # and the same as each prompt alone
     assert [sharing.generate([p], max_new_tokens=10)[0] for p in SHARED_PROMPTS] == plain.generate(
         SHARED_PROMPTS, max_new_tokens=10)
+
+
+def test_nucleus_from_the_top_k_equals_the_full_sort(backend, monkeypatch):
+    """Top-p sampling looks at the top NUCLEUS_TOP_K first; when they hold less than
+    top_p it falls back to sorting the vocabulary: both give the same samples."""
+    import dvvln.llm.hf as hf
+
+    kwargs = dict(n=4, temperature=1.5, top_p=0.9, max_new_tokens=6, seed=3)
+    wide = backend.generate(PROMPTS, **kwargs)
+    monkeypatch.setattr(hf, "NUCLEUS_TOP_K", 2)  # too few: every step takes the fallback
+    assert backend.generate(PROMPTS, **kwargs) == wide

@@ -30,6 +30,8 @@ class DecisionContext:
     observation: Observation
     history: list[str]
     entities: list[str] = field(default_factory=list)
+    #: masked instructions by entity count, computed once per decision (see MaskedEntityVerifier.masked)
+    masked_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def option_texts(self) -> list[str]:
@@ -149,13 +151,18 @@ class MaskedEntityVerifier:
         self.stats = VerifierStats()
 
     def masked(self, context: DecisionContext) -> list[tuple[str, str]]:
-        """(entity, masked instruction) pairs for the R salient entities of this step."""
+        """(entity, masked instruction) pairs for the R salient entities of this step
+        (cached on the context: every candidate and every adaptive round asks again)."""
+        cached = context.masked_cache.get(self.entities)
+        if cached is not None:
+            return cached
         pairs = []
         for entity in salient_entities(context.entities, context.step, self.entities):
             try:
                 pairs.append((entity, mask_entity(context.instruction, entity)))
             except ValueError:
                 continue  # an extractor may normalise an entity away from its surface form
+        context.masked_cache[self.entities] = pairs
         return pairs
 
     def verify(self, backend, items, seed):

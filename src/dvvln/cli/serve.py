@@ -23,7 +23,7 @@ def serve(
     autocast: str = typer.Option(
         "auto", "--autocast", help="bf16 autocast over fp32 weights: auto (on CPUs with native bf16), on or off."
     ),
-    batch_size: int = typer.Option(16, "--batch-size", help="Most sequences decoded at once."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Most sequences decoded at once."),
     fail_rate: float = typer.Option(0.0, "--fail-rate", help="Answer this share of requests with 503 (testing retries)."),
     fail_seed: int = typer.Option(0, "--fail-seed", help="Seed of the injected failures."),
     api_key_env: Optional[str] = typer.Option(

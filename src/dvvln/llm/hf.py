@@ -46,6 +46,9 @@ def cpu_has_fast_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
+NUCLEUS_TOP_K = 256
+"""Candidates examined first for top-p sampling (the full sort is the fallback)."""
+
 MIN_SHARED_PREFIX = 16
 """Tokens two prompts must share before their common prefix is prefilled once."""
 
@@ -105,9 +108,9 @@ class HFBackend(UsageAccounting):
         device: str = "auto",
         dtype: str = "auto",
         threads: Optional[int] = None,
-        batch_size: int = 16,
+        batch_size: int = 64,
         autocast: bool | str = "auto",
-        max_batch_tokens: int = 8192,
+        max_batch_tokens: int = 32768,
         name: Optional[str] = None,
     ) -> None:
         if threads is not None:
@@ -131,9 +134,9 @@ class HFBackend(UsageAccounting):
         cls,
         model,
         tokenizer,
-        batch_size: int = 16,
+        batch_size: int = 64,
         autocast: bool | str = False,
-        max_batch_tokens: int = 8192,
+        max_batch_tokens: int = 32768,
         name: str = "hf:in-memory",
     ) -> "HFBackend":
         """Wrap a model already in memory (e.g. mid-training evaluation)."""
@@ -396,36 +399,44 @@ class HFBackend(UsageAccounting):
             texts.append(cut_at_stop(text, stop)[0])
         return texts, finished, generated
 
-    def _prefill(self, prompt_ids: list[list[int]]):
-        """KV cache, last-position logits, attention mask and next positions for a
-        batch of prompts.
+    def _prefill(self, prompt_ids: list[list[int]], keep: int = 1, min_tail: Optional[Sequence[int]] = None):
+        """KV cache, logits of the last ``keep`` positions, attention mask and next
+        positions for a batch of prompts.
 
         When prompts share a head (``shared_prefix_lengths``), each distinct head is
         prefilled once and its cache rows are copied to the prompts that share it;
         only the tails are computed per prompt. A row is then
         ``[pad][head][pad][tail]``: the mask skips both pads and positions count
         only real tokens, so the model sees the same sequence as in one pass.
+        ``min_tail[i]`` keeps at least that many of row i's last tokens in its tail
+        (scoring needs logits there); the default is one.
         """
+        tails_needed = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
         shared = shared_prefix_lengths(prompt_ids) if self.prefix_sharing else [0] * len(prompt_ids)
+        shared = [s if 0 < s <= len(ids) - need else (len(ids) - need if s > 0 else 0)
+                  for s, ids, need in zip(shared, prompt_ids, tails_needed)]
+        shared = [s if s >= MIN_SHARED_PREFIX else 0 for s in shared]
         heads: dict[tuple[int, ...], int] = {}
         for ids, length in zip(prompt_ids, shared):
             if length:
                 heads.setdefault(tuple(ids[:length]), len(heads))
-        if len(heads) == 0 or len(heads) == len(prompt_ids) or min(len(ids) for ids in prompt_ids) < 2:
+        members = sum(1 for length in shared if length)
+        if len(heads) == 0 or len(heads) == members or any(
+                len(ids) <= need for ids, need in zip(prompt_ids, tails_needed)):
             ids, mask, positions = self._left_pad(prompt_ids)
             cache = _new_cache(self.model)
-            logits = self._forward(ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
-            return cache, logits, mask, positions[:, -1:] + 1
-        # prompts without a shared head keep all but their last token as a head of their own
+            logits = self._forward(ids, mask, positions, cache, logits_to_keep=keep)
+            return cache, logits[:, -1, :] if keep == 1 else logits, mask, positions[:, -1:] + 1
+        # prompts without a shared head keep all but their tail as a head of their own
         row_heads, tails = [], []
         head_rows = [list(head) for head in heads]
-        for ids, length in zip(prompt_ids, shared):
+        for ids, length, need in zip(prompt_ids, shared, tails_needed):
             if length:
                 row_heads.append(heads[tuple(ids[:length])])
             else:
+                length = len(ids) - need
                 row_heads.append(len(head_rows))
-                head_rows.append(list(ids[:-1]))
-                length = len(ids) - 1
+                head_rows.append(list(ids[:length]))
             tails.append(list(ids[length:]))
         head_ids, head_mask, head_positions = self._left_pad(head_rows)
         cache = _new_cache(self.model)
@@ -435,10 +446,10 @@ class HFBackend(UsageAccounting):
         tail_ids, tail_mask, _ = self._left_pad(tails)
         mask = torch.cat([head_mask[expand], tail_mask], dim=1)
         positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, -tail_ids.shape[1]:]
-        logits = self._forward(tail_ids, mask, positions, cache, logits_to_keep=1)[:, -1, :]
+        logits = self._forward(tail_ids, mask, positions, cache, logits_to_keep=keep)
         self._cached_in_call += sum(len(ids) for ids in prompt_ids) - sum(len(t) for t in tails) - sum(
             len(row) for row in head_rows)
-        return cache, logits, mask, positions[:, -1:] + 1
+        return cache, logits[:, -1, :] if keep == 1 else logits, mask, positions[:, -1:] + 1
 
     def _hit_stop(self, tokens: list[int], stop: tuple[str, ...]) -> bool:
         text = self.tokenizer.decode(tokens, skip_special_tokens=True)
@@ -451,10 +462,15 @@ class HFBackend(UsageAccounting):
             return logits.argmax(dim=-1).cpu()
         probs = torch.softmax(logits / temperature, dim=-1)
         if top_p < 1:
-            # Nucleus: sort, keep the smallest prefix whose mass reaches top_p.
-            probs, order = torch.sort(probs, dim=-1, descending=True, stable=True)
-            before = probs.cumsum(dim=-1) - probs
-            probs = probs.masked_fill(before >= top_p, 0.0)
+            # Nucleus: the smallest prefix of the descending probabilities whose mass
+            # reaches top_p. The top NUCLEUS_TOP_K hold it almost always, and taking
+            # them is far cheaper than sorting a 50k vocabulary for every row.
+            k = min(NUCLEUS_TOP_K, probs.shape[-1])
+            top, order = torch.topk(probs, k, dim=-1, sorted=True)
+            if bool((top.sum(dim=-1) < top_p).any()):
+                top, order = torch.sort(probs, dim=-1, descending=True, stable=True)
+            before = top.cumsum(dim=-1) - top
+            probs = top.masked_fill(before >= top_p, 0.0)
         else:
             order = None  # inverse CDF in vocabulary order: exact, and no sort needed
         cdf = probs.cumsum(dim=-1)
@@ -499,23 +515,26 @@ class HFBackend(UsageAccounting):
                     f"the model's {self._max_positions} positions"
                 )
         lengths = [len(pairs[i][0]) + len(pairs[i][1]) for i in work]
+        self._cached_in_call = 0
+        order = self._sharing_order([pairs[i][0] + pairs[i][1] for i in work])
         with self._precision():
-            for chunk in self._chunks(lengths, 1):
+            for chunk in self._chunks(lengths, 1, order):
                 members = [work[k] for k in chunk]
                 values = self._score_batch([pairs[i] for i in members])
                 for index, value in zip(members, values):
                     totals[index] = value
         usage.prompt_tokens = sum(len(context) for context, _ in pairs)
         usage.scored_tokens = sum(len(scored) for _, scored in pairs)
+        usage.cached_prompt_tokens = self._cached_in_call
         usage.seconds = time.perf_counter() - started
         self._account(usage)
         return totals
 
     @torch.no_grad()
     def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
-        ids, mask, positions = self._left_pad([context + scored for context, scored in pairs])
         longest = max(len(scored) for _, scored in pairs)
-        logits = self._forward(ids, mask, positions, None, logits_to_keep=longest + 1)
+        _, logits, _, _ = self._prefill([context + scored for context, scored in pairs], keep=longest + 1,
+                                        min_tail=[len(scored) + 1 for _, scored in pairs])
         values = []
         for row, (_, scored) in enumerate(pairs):
             count = len(scored)
