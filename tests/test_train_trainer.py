@@ -96,6 +96,28 @@ def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
     meta = json.loads((result.adapter / "adapter_config.json").read_text())
     assert meta["method"] == "normbias" and meta["trainable_parameters"] == count
     assert meta["base_model"] == str(Path(tiny_model).resolve()) and meta["seed"] == 0
+    assert meta["in_context_example"] is False  # evaluation builds its prompts the same way
+
+
+def test_evaluation_prompts_follow_the_adapter():
+    """An adapter trained without the in-context example is evaluated without it; a
+    bare model gets the example; an explicit setting wins."""
+    from types import SimpleNamespace
+
+    from dvvln.eval.setup import EvalSettings, prompt_example_for
+
+    bare = SimpleNamespace(adapter_config=None)
+    trained = SimpleNamespace(adapter_config={"method": "normbias", "in_context_example": False})
+    with_example = SimpleNamespace(adapter_config={"method": "normbias", "in_context_example": True})
+    older = SimpleNamespace(adapter_config={"method": "normbias"})
+    server = SimpleNamespace()
+    default = EvalSettings()
+    assert prompt_example_for(bare, default) is True
+    assert prompt_example_for(server, default) is True
+    assert prompt_example_for(trained, default) is False
+    assert prompt_example_for(older, default) is False
+    assert prompt_example_for(with_example, default) is True
+    assert prompt_example_for(trained, EvalSettings(in_context_example=True)) is True
 
 
 def test_reloaded_adapter_reproduces_trained_logits(tiny_model, train_file, tmp_path):

@@ -32,7 +32,7 @@ CaptionWordsOpt = typer.Option(12, "--caption-words", help="Cut option captions 
 BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in lock step (default: all).")
 EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
 ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
-ExampleOpt = typer.Option(True, "--example/--no-example", help="Include the in-context example in navigation prompts.")
+ExampleOpt = typer.Option(None, "--example/--no-example", help="Include the in-context example in navigation prompts (default: as the adapter was trained; with no adapter, yes).")
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
@@ -89,7 +89,7 @@ def eval_command(
     model: Optional[str] = ModelOpt, backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt,
     temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
-    example: bool = ExampleOpt, max_new_tokens: int = MaxNewOpt,
+    example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -120,7 +120,7 @@ def ablate_command(
     K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt,
     backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt,
     verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt,
-    entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
+    entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
@@ -144,7 +144,7 @@ def sweep_command(
     R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt, backend: str = BackendOpt,
     base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt, verify_temperature: float = VTempOpt,
     captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt,
-    threads: Optional[int] = ThreadsOpt, example: bool = ExampleOpt,
+    threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     selector: str = typer.Option("dual", "--selector", help="Selector whose sensitivity is swept."),
     ks: str = typer.Option("1,2,4,6,8", "--Ks", help="K values (at P=4)."),
     ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4)."),

@@ -66,7 +66,10 @@ class EvalSettings:
     verify_temperature: float = 1.0
     top_p: float = 0.95
     max_new_tokens: int = 40
-    in_context_example: bool = True
+    #: None follows the model: an adapter's recorded training prompts (dvvln train
+    #: writes ``in_context_example`` into its config; older adapters were trained
+    #: without the example), and the example for a bare model, which needs it.
+    in_context_example: Optional[bool] = None
     seed: int = 0
     batch_episodes: Optional[int] = None
     entities: str = "lexical"
@@ -106,11 +109,21 @@ def make_extractor(name: str) -> EntityExtractor:
     raise ValueError(f"unknown entity extractor {name!r}: use lexical or spacy")
 
 
+def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
+    """Whether navigation prompts carry the in-context example (see EvalSettings)."""
+    if settings.in_context_example is not None:
+        return settings.in_context_example
+    adapter_config = getattr(backend, "adapter_config", None)
+    if adapter_config is None:
+        return True
+    return bool(adapter_config.get("in_context_example", False))
+
+
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
                              temperature=settings.temperature, verify_temperature=settings.verify_temperature)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
-                             in_context_example=settings.in_context_example, seed=settings.seed)
+                             in_context_example=prompt_example_for(backend, settings), seed=settings.seed)
     return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
 
 

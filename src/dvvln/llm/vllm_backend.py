@@ -75,6 +75,12 @@ class VLLMBackend(UsageAccounting):
 
         self.model_dir = merged_model_dir(model, adapter)
         self.adapter = str(adapter) if adapter is not None else None
+        if adapter is not None:
+            from dvvln.llm.adapters import read_adapter_config
+
+            self.adapter_config = read_adapter_config(adapter)
+        else:
+            self.adapter_config = None
         options = {"enable_prefix_caching": True, **engine_options}
         self.llm = LLM(model=str(self.model_dir), dtype=dtype, max_model_len=max_model_len,
                        seed=seed, **options)

@@ -33,6 +33,7 @@ from typing import Any, Callable, Optional, Sequence
 import torch
 import torch.nn.functional as F
 
+from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE
 from dvvln.llm.adapters import (
     LORA_WEIGHTS,
     apply_normbias,
@@ -315,10 +316,11 @@ def checkpoint_dirs(out: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 
 
-def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int, history: list[dict], data_hash: str) -> Path:
+def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int, history: list[dict], data_hash: str,
+                    adapter_meta: Optional[dict] = None) -> Path:
     target = Path(config.out) / CHECKPOINTS / f"step-{step:08d}"
     with atomic_directory(target) as scratch:
-        save_adapter(model, scratch / "adapter", config, extra={"step": step})
+        save_adapter(model, scratch / "adapter", config, extra={"step": step, **(adapter_meta or {})})
         state = {
             "step": step,
             "optimizer": optimizer.state_dict(),
@@ -470,6 +472,10 @@ def train(
     records = read_records(config.train, tasks=tasks, limit=config.limit)
     if not records:
         raise ValueError(f"{config.train}: no records for tasks {list(tasks)}")
+    # Evaluation must build navigation prompts the way training did: the adapter
+    # records whether its cot prompts carried the in-context example.
+    adapter_meta = {"in_context_example": any(
+        IN_CONTEXT_EXAMPLE in r.get("prompt", "") for r in records if r.get("task") in ("cot", "pred", "vm", "act"))}
     model, tokenizer, trainable = prepare_model(config)
     log(f"trainable parameters: {trainable:,} ({config.method})")
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
@@ -545,7 +551,7 @@ def train(
             if bar is not None:
                 bar.update(done, last_loss, tokens_done / max(seconds, 1e-9))
             if done % config.save_every == 0 or done == total_steps:
-                save_checkpoint(model, optimizer, scheduler, config, done, history, data_hash)
+                save_checkpoint(model, optimizer, scheduler, config, done, history, data_hash, adapter_meta)
                 _write_log(out, history)
             if stop_after is not None and done >= stop_after:
                 break
@@ -556,7 +562,7 @@ def train(
     final_step = history[-1]["step"] if history else start_step
     adapter = out / FINAL_ADAPTER
     if final_step >= total_steps:
-        save_adapter(model, adapter, config, extra={"step": final_step, "val_loss": val_loss})
+        save_adapter(model, adapter, config, extra={"step": final_step, "val_loss": val_loss, **adapter_meta})
     return TrainResult(
         out=out, adapter=adapter, steps=final_step, trainable_parameters=trainable,
         train_examples=len(examples), final_loss=last_loss, val_loss=val_loss,
