@@ -1,4 +1,9 @@
-"""A rule-driven backend for agent tests: answers are functions of the prompt."""
+"""A rule-driven backend for agent tests: answers are functions of the prompt.
+
+Unlike :class:`dvvln.llm.scripted.ScriptedBackend`, which draws samples among
+weighted alternatives, this one returns exactly the i-th scripted text as sample i
+(and verifier answers as functions of the candidate and sample index), so the
+tie-breaking and skip tests can fix candidate order and verification patterns."""
 
 from __future__ import annotations
 

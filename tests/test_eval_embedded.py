@@ -39,3 +39,22 @@ def test_eval_with_embedded_model_and_world_adapter(tiny_world, tmp_path):
     record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
     assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
     assert json.loads((out / "submission.json").read_text())[0]["trajectory"][0][0]
+
+
+@pytest.mark.realdata
+def test_r2r_adapter_navigates_real_r2r(real_data, tmp_path):
+    """The shipped r2r adapter on real R2R val_seen: its prompts carry no example
+    (as in training), every sample parses, and the run writes its files."""
+    assert "r2r" in shipped_adapters()
+    out = tmp_path / "greedy"
+    result = CliRunner().invoke(app, [
+        "eval", "--data", str(real_data), "--split", "val_seen", "--selector", "greedy", "--adapter", "r2r",
+        "--out", str(out), "--limit", "2", "--seed", "0", "--threads", "2",
+    ])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 2
+    assert metrics["navigator_counts"]["samples_unparsable"] == 0
+    assert metrics["config"]["in_context_example"] is None  # resolved from the adapter: no example
+    record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
+    assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
