@@ -78,7 +78,14 @@ def test_ablation_table_and_report(line_world, tmp_path):
     assert [r["mode"] for r in rows] == ["greedy", "vote", "dual", "dual-ev"]
     assert rows[2]["relative_cost"]["backend_calls"] >= 1.0
     table = ablation_markdown(rows)
-    assert table.count("\n") == 2 + 4 and "| dual |" in table
+    assert table.split("\n\n")[0].count("\n") == 1 + 4 and "| dual |" in table
+    # paired margins: the mean of per-episode differences, inside its own interval
+    for row in rows[1:]:
+        value, low, high = row["paired"]["SR_minus_greedy"]
+        assert low <= value <= high
+        assert value == pytest.approx(row["SR"] - rows[0]["SR"], abs=0.01)
+        assert f"{row['mode']} SR - greedy: " in table
+    assert "SR_minus_greedy" not in rows[0]["paired"]
     assert json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"][0]["mode"] == "greedy"
     page = build_report(tmp_path / "abl").read_text()
     assert "Trace viewer" in page and "data:image/png;base64" in page

@@ -62,9 +62,45 @@ def ablate(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir:
         rows.append(_row(mode, metrics, results.get("greedy")))
         if progress:
             progress(mode, metrics)
+    paired = paired_differences(out_dir, list(results), data)
+    for row in rows:
+        row["paired"] = paired.get(row["mode"], {})
     atomic_write_json(out_dir / "ablation.json", {"settings": settings.as_dict(), "rows": rows})
     atomic_write_text(out_dir / "ablation.md", ablation_markdown(rows))
     return rows
+
+
+def paired_differences(out_dir: Path, modes: Sequence[str], data: EvalData, baselines: Sequence[str] = ("greedy", "vote"),
+                       samples: int = 1000, seed: int = 0) -> dict[str, dict]:
+    """Per mode, its SR minus each baseline's on the same episodes, in points, with a
+    95% paired bootstrap interval (episodes resampled together): the honest margin,
+    since two runs on one split share most of their variance."""
+    import numpy as np
+
+    from dvvln.env.submission import score_predictions
+    from dvvln.eval.runner import RESULTS, read_results
+
+    success = {}
+    for mode in modes:
+        records = read_results(Path(out_dir) / mode / RESULTS)
+        scores, _ = score_predictions({k: r["trajectory"] for k, r in records.items()}, data.episodes, data.graphs,
+                                      data.bbox, partial=True, bootstrap=0)
+        success[mode] = {s.episode_id: s.SR for s in scores}
+    out: dict[str, dict] = {}
+    rng = np.random.default_rng(seed)
+    for mode in modes:
+        for base in baselines:
+            if base == mode or base not in success:
+                continue
+            common = sorted(set(success[mode]) & set(success[base]))
+            if not common:
+                continue
+            diff = np.array([success[mode][e] - success[base][e] for e in common], dtype=np.float64) * 100.0
+            means = diff[rng.integers(0, len(diff), size=(samples, len(diff)))].mean(axis=1)
+            low, high = np.quantile(means, [0.025, 0.975])
+            out.setdefault(mode, {})[f"SR_minus_{base}"] = [round(float(diff.mean()), 2), round(float(low), 2),
+                                                             round(float(high), 2)]
+    return out
 
 
 def _fmt_ci(value, ci) -> str:
@@ -86,7 +122,12 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
             + f" | {cost.get('backend_calls', 0):.2f} | {tokens:.0f} | {cost.get('wall_seconds', 0):.3f} | "
             + (f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-")) + " |"
         )
-    return header + "\n".join(lines) + "\n"
+    margins = []
+    for r in rows:
+        for key, (value, low, high) in sorted((r.get("paired") or {}).items()):
+            margins.append(f"- {r['mode']} {key.replace('SR_minus_', 'SR - ')}: {value:+.1f} [{low:+.1f}, {high:+.1f}] "
+                           "points (paired bootstrap over the same episodes)")
+    return header + "\n".join(lines) + "\n" + ("\n" + "\n".join(margins) + "\n" if margins else "")
 
 
 def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path,
