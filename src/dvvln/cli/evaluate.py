@@ -187,7 +187,7 @@ def demo_command(
     episodes: int = typer.Option(3, "--episodes", help="val_unseen episodes in the ablation."),
     seed: int = typer.Option(0, "--seed", help="Seed of the world and of every sampled draw."),
     modes: str = typer.Option("greedy,vote,tfv,mev,dual", "--modes", help="Selectors to compare (the paper's ablation rows; add dual-ev, dual-adaptive)."),
-    adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world)."),
+    adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world, r2r)."),
     threads: Optional[int] = ThreadsOpt,
 ) -> None:
     """The main job on the embedded default: build a small synthetic world, load the embedded SmolLM2 with
