@@ -35,7 +35,7 @@ def test_eval_with_embedded_model_and_world_adapter(tiny_world, tmp_path):
     assert metrics["episodes"] == 2
     # the adapter has learned the output format: most samples parse
     counts = metrics["navigator_counts"]
-    assert counts["samples_unparsable"] <= 0.25 * counts["samples"]
+    assert counts.get("samples_unparsable", 0) <= 0.25 * counts["samples"]
     record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
     assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
     assert json.loads((out / "submission.json").read_text())[0]["trajectory"][0][0]
@@ -54,7 +54,7 @@ def test_r2r_adapter_navigates_real_r2r(real_data, tmp_path):
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["episodes"] == 2
-    assert metrics["navigator_counts"]["samples_unparsable"] == 0
+    assert metrics["navigator_counts"].get("samples_unparsable", 0) == 0
     assert metrics["config"]["in_context_example"] is None  # resolved from the adapter: no example
     record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
     assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
