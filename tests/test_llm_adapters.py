@@ -18,7 +18,7 @@ from dvvln.llm.adapters import (
     save_normbias_adapter,
 )
 from dvvln.llm.hf import HFBackend
-from dvvln.llm.tiny import build_tiny_llama
+from dvvln.llm.tiny import build_tiny_llama, randomize_normbias
 
 TEXT = ["Walk past the kitchen and stop.", "Action: C."]
 
@@ -74,12 +74,7 @@ def test_apply_normbias_keeps_outputs_and_counts(tiny_dir):
 
 def test_normbias_round_trip_identical_logits(tmp_path, tiny_dir):
     model, tokenizer = load_causal_lm(tiny_dir)
-    apply_normbias(model)
-    generator = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for name, param in model.named_parameters():
-            if name in set(normbias_parameter_names(model)):
-                param.add_(torch.randn(param.shape, generator=generator) * 0.1)
+    randomize_normbias(model, seed=0)
     expected = logits_of(model, tokenizer)
     out = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir), extra={"steps": 3})
     config = read_adapter_config(out)
@@ -133,12 +128,7 @@ def test_lora_round_trip(tmp_path, tiny_dir):
 
 def _perturbed_normbias_adapter(tiny_dir, out):
     model, tokenizer = load_causal_lm(tiny_dir)
-    apply_normbias(model)
-    generator = torch.Generator().manual_seed(3)
-    with torch.no_grad():
-        for name, param in model.named_parameters():
-            if name in set(normbias_parameter_names(model)):
-                param.add_(torch.randn(param.shape, generator=generator) * 0.1)
+    randomize_normbias(model, seed=3)
     return model, tokenizer, save_normbias_adapter(model, out, base_model=str(tiny_dir))
 
 

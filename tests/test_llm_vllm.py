@@ -80,19 +80,13 @@ def test_score_matches_the_hf_backend(engine, tiny_dir):
 
 def test_a_dvvln_adapter_is_merged_for_vllm(tmp_path, tiny_dir):
     """A normBias adapter reaches vLLM merged: its scores follow the adapter."""
-    import torch
-
-    from dvvln.llm.adapters import apply_normbias, load_causal_lm, normbias_parameter_names, save_normbias_adapter
+    from dvvln.llm.adapters import load_causal_lm, save_normbias_adapter
     from dvvln.llm.hf import HFBackend
+    from dvvln.llm.tiny import randomize_normbias
     from dvvln.llm.vllm_backend import merged_model_dir
 
     model, _ = load_causal_lm(tiny_dir)
-    apply_normbias(model)
-    generator = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for name, param in model.named_parameters():
-            if name in set(normbias_parameter_names(model)):
-                param.add_(torch.randn(param.shape, generator=generator) * 0.2)
+    randomize_normbias(model, seed=0, scale=0.2)
     adapter = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir))
     merged = merged_model_dir(None, adapter, cache_root=tmp_path / "cache")
     assert merged == merged_model_dir(None, adapter, cache_root=tmp_path / "cache")  # cached

@@ -32,7 +32,7 @@ from dvvln.llm.adapters import (
     resolve_device,
 )
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.util import check_generate_args, common_prefix_length, cut_at_stop, row_seed, UsageAccounting
+from dvvln.llm.util import apply_chat_template, check_generate_args, common_prefix_length, cut_at_stop, row_seed, UsageAccounting
 
 
 @lru_cache(maxsize=1)
@@ -207,12 +207,7 @@ class HFBackend(UsageAccounting):
 
     def chat_prompt(self, user: str, system: Optional[str] = None) -> str:
         """Wrap text in the tokenizer's chat template (instruct models answer better)."""
-        if not getattr(self.tokenizer, "chat_template", None):
-            return user
-        messages = ([{"role": "system", "content": system}] if system else []) + [
-            {"role": "user", "content": user}
-        ]
-        return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        return apply_chat_template(self.tokenizer, user, system)
 
     def encode(self, text: str) -> list[int]:
         return list(self.tokenizer(text, add_special_tokens=True)["input_ids"])

@@ -3,7 +3,7 @@ HTTP backends stay light)."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 from dvvln.llm.base import TokenUsage, prompt_seed
 
@@ -21,6 +21,15 @@ def common_prefix_length(a: Sequence[int], b: Sequence[int]) -> int:
         if a[index] != b[index]:
             return index
     return length
+
+
+def apply_chat_template(tokenizer, user: str, system: Optional[str] = None) -> str:
+    """Wrap text in the tokenizer's chat template (instruct models answer better);
+    unchanged when the tokenizer has none."""
+    if not getattr(tokenizer, "chat_template", None):
+        return user
+    messages = ([{"role": "system", "content": system}] if system else []) + [{"role": "user", "content": user}]
+    return tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
 
 def cut_at_stop(text: str, stop: Sequence[str]) -> tuple[str, bool]:

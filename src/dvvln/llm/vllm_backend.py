@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.util import UsageAccounting, check_generate_args, common_prefix_length, cut_at_stop, row_seed
+from dvvln.llm.util import apply_chat_template, UsageAccounting, check_generate_args, common_prefix_length, cut_at_stop, row_seed
 
 
 def vllm_available() -> bool:
@@ -100,12 +100,8 @@ class VLLMBackend(UsageAccounting):
                 "prefix_caching": bool(self.engine_options.get("enable_prefix_caching"))}
 
     def chat_prompt(self, user: str, system: Optional[str] = None) -> str:
-        if not getattr(self.tokenizer, "chat_template", None):
-            return user
-        messages = ([{"role": "system", "content": system}] if system else []) + [
-            {"role": "user", "content": user}
-        ]
-        return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        """Wrap text in the tokenizer's chat template (instruct models answer better)."""
+        return apply_chat_template(self.tokenizer, user, system)
 
     def encode(self, text: str) -> list[int]:
         return list(self.tokenizer(text, add_special_tokens=True)["input_ids"])
