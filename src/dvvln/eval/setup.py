@@ -146,5 +146,5 @@ def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optiona
     if kind == "vllm":
         from dvvln.llm.vllm_backend import VLLMBackend
 
-        return VLLMBackend(model or "embedded", adapter=adapter_path, **options)
+        return VLLMBackend(model if (model or adapter_path) else "embedded", adapter=adapter_path, **options)
     raise ValueError(f"unknown backend {kind!r}: use hf, vllm or openai")

@@ -408,8 +408,7 @@ class HFBackend(UsageAccounting):
         """
         tails_needed = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
         shared = shared_prefix_lengths(prompt_ids) if self.prefix_sharing else [0] * len(prompt_ids)
-        shared = [s if 0 < s <= len(ids) - need else (len(ids) - need if s > 0 else 0)
-                  for s, ids, need in zip(shared, prompt_ids, tails_needed)]
+        shared = [min(s, len(ids) - need) for s, ids, need in zip(shared, prompt_ids, tails_needed)]
         shared = [s if s >= MIN_SHARED_PREFIX else 0 for s in shared]
         heads: dict[tuple[int, ...], int] = {}
         for ids, length in zip(prompt_ids, shared):

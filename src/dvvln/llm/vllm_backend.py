@@ -6,7 +6,7 @@ and history, so their KV cache is computed once), and per-request seeded samplin
 
 Adapters: vLLM serves plain checkpoints, so a dvvln adapter (normBias or LoRA) is
 merged into its base model once and the merged safetensors directory is cached under
-``~/.cache/dvvln/merged/<digest>`` (``dvvln model merge`` writes one anywhere, for
+``$DVVLN_CACHE/merged/<adapter>-<digest>`` (default ``~/.cache/dvvln``) (``dvvln model merge`` writes one anywhere, for
 ``vllm serve``). normBias biases land in the ``attention_bias``/``mlp_bias`` layout
 that vLLM's Llama reads.
 
@@ -16,7 +16,6 @@ Reproducibility: every sample of every prompt is its own request seeded with
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -36,13 +35,14 @@ def merged_model_dir(model: str | Path | None, adapter: str | Path | None,
     """A safetensors directory vLLM can load: the base itself without an adapter, else
     the base with the adapter merged in (built once, keyed by the adapter's bytes)."""
     from dvvln.llm.adapters import export_merged_model, is_embedded_name, merged_model_key
+    from dvvln.llm.embedded import cache_root as dvvln_cache_root
     from dvvln.llm.embedded import embedded_model_path
 
     if adapter is None:
         if model is None or is_embedded_name(model):
             return Path(embedded_model_path())
         return Path(model)
-    root = cache_root or Path(os.environ.get("DVVLN_CACHE", Path.home() / ".cache" / "dvvln")) / "merged"
+    root = cache_root or dvvln_cache_root() / "merged"
     target = root / merged_model_key(model, adapter)
     if not (target / "config.json").is_file():
         export_merged_model(model, adapter, target)
