@@ -71,3 +71,16 @@ def line_world(tmp_path: Path) -> Path:
     (root / "R2R").mkdir(parents=True)
     (root / "R2R" / "R2R_val_seen.json").write_text(json.dumps(r2r))
     return root
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny models run fastest on one thread, and on a shared 2-core machine extra
+    OpenMP threads spin against other jobs. Modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)

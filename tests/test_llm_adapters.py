@@ -20,15 +20,9 @@ from dvvln.llm.adapters import (
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama, randomize_normbias
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
 TEXT = ["Walk past the kitchen and stop.", "Action: C."]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
 
 
 @pytest.fixture(scope="module")

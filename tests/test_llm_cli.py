@@ -13,13 +13,7 @@ from dvvln.cli import model as model_cli
 from dvvln.llm.adapters import apply_normbias, load_causal_lm, save_normbias_adapter
 from dvvln.llm.tiny import build_tiny_llama
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -9,21 +9,14 @@ from dvvln.llm.base import LLMBackend
 from dvvln.llm.hf import HFBackend, common_prefix_length
 from dvvln.llm.tiny import build_tiny_llama
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
 PROMPTS = [
     "Walk past the kitchen and stop at the bottom of the stairs.",
     "Action:",
     "Is this the correct next step? Answer True or False. Answer:",
     "Go",
 ]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread (and do not fight other jobs)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
 
 
 @pytest.fixture(scope="module")

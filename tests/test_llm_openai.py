@@ -19,15 +19,9 @@ from dvvln.llm.openai_compat import BackendError, OpenAICompatBackend
 from dvvln.llm.server import make_server
 from dvvln.llm.tiny import build_tiny_llama
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
 PROMPTS = ["Walk past the kitchen", "Action:", "Answer: ", "Go", "Turn left at the painting"]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
 
 
 @pytest.fixture(scope="module")

@@ -18,13 +18,7 @@ from dvvln.llm.vision import (
     find_panoramas,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def write_views(folder, scan, viewpoint, seed, views=range(36)):

@@ -14,14 +14,7 @@ from dvvln.llm.tiny import build_tiny_llama
 
 from tests.test_train_labels import caption_world  # noqa: F401  (fixture)
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread; on a shared CPU extra OpenMP threads spin."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture

@@ -14,14 +14,7 @@ from dvvln.train.evaluate import forward_rule, parse_action, step_accuracy
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import TrainConfig, train
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread; on a shared CPU extra OpenMP threads spin."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def test_parse_action_and_forward_rule():
