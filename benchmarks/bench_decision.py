@@ -9,9 +9,11 @@ the same lock-step batches of ``--batch`` contexts, so trajectories that differ 
 (a mode that stops early has fewer, cheaper decisions) cannot skew the ratio. Modes are
 run interleaved, ``--rounds`` times, and the per-mode median is reported.
 
-``--sharing both`` also runs each mode with the HF backend's shared prompt-head
-prefill turned off, to show what prefix reuse saves; ratios are against greedy with
-sharing on. ``--episodes-mode`` adds the end-to-end measure (whole episodes, s per
+``--sharing all`` also runs each mode with the HF backend's cross-call prefix store
+off (``within call``: only heads shared inside one call are prefilled once) and with
+all prefix reuse off (``no reuse``), to show what each saves; ratios are against
+greedy with everything on. The store is emptied before every run, so no mode starts
+from the prompts another one left. ``--episodes-mode`` adds the end-to-end measure (whole episodes, s per
 decision actually taken).
 """
 
@@ -59,7 +61,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--sharing", choices=("both", "on", "off"), default="on")
+    parser.add_argument("--sharing", choices=("all", "on", "call", "off"), default="on")
     parser.add_argument("--episodes-mode", action="store_true", help="also time whole episodes")
     args = parser.parse_args()
 
@@ -69,7 +71,9 @@ def main() -> None:
     settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=1)
     data = load_eval_data(root, settings)
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
-    variants = {"both": (True, False), "on": (True,), "off": (False,)}[args.sharing]
+    variants = {"all": ("on", "call", "off"), "on": ("on",), "call": ("call",), "off": ("off",)}[args.sharing]
+    store = backend.prefix_store
+    suffix = {"on": "", "call": " (within call)", "off": " (no reuse)"}
     modes = args.modes.split(",")
     contexts = reference_contexts(data, make_navigator(backend, settings))
     batches = [contexts[i:i + args.batch] for i in range(0, len(contexts), args.batch)]
@@ -78,9 +82,11 @@ def main() -> None:
     for _ in range(args.rounds):
         for mode in modes:
             for sharing in variants:
-                backend.prefix_sharing = sharing
+                backend.prefix_sharing = sharing != "off"
+                backend.prefix_store = store if sharing == "on" else None
+                backend.clear_prefix_cache()
                 settings.selector = mode
-                label = mode if sharing else f"{mode} (no reuse)"
+                label = mode + suffix[sharing]
                 navigator = make_navigator(backend, settings)
                 before_calls, before_cached = backend.usage.calls, backend.usage.cached_prompt_tokens
                 begin = time.perf_counter()
@@ -93,7 +99,7 @@ def main() -> None:
                     "cached": backend.usage.cached_prompt_tokens - before_cached,
                     "verified": counts.get("verified_decisions", 0), "agreed": counts.get("skipped_verification", 0),
                 }
-    backend.prefix_sharing = True
+    backend.prefix_sharing, backend.prefix_store = True, store
     base = statistics.median(timings[modes[0] if "greedy" not in modes else "greedy"])
     print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
           f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")

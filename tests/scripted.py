@@ -22,9 +22,10 @@ def prompt_kind(prompt: str) -> str:
 
 
 def candidate_letter(prompt: str) -> str:
-    """The candidate under verification (TFV: from its CoT; MEV: from the action taken)."""
-    match = re.search(r"Candidate: .*Action: ([A-Z]+)", prompt) or re.search(r"Action taken: ([A-Z]+)\.", prompt)
-    return match.group(1)
+    """The candidate under verification (MEV: the action taken; TFV: the last action of
+    the prompt, its candidate output -- an in-context example's comes before it)."""
+    match = re.search(r"Action taken: ([A-Z]+)\.", prompt)
+    return match.group(1) if match else re.findall(r"Action: ([A-Z]+)", prompt)[-1]
 
 
 class RuleBackend:

@@ -260,3 +260,43 @@ def test_nucleus_from_the_top_k_equals_the_full_sort(backend, monkeypatch):
     wide = backend.generate(PROMPTS, **kwargs)
     monkeypatch.setattr(hf, "NUCLEUS_TOP_K", 2)  # too few: every step takes the fallback
     assert backend.generate(PROMPTS, **kwargs) == wide
+
+
+def test_prefix_store_serves_later_calls_with_the_same_results(tiny_dir):
+    """A prompt that extends one prefilled in an earlier call starts from the stored
+    states -- and computes exactly what a fresh prefill computes."""
+    stored = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=4096)
+    plain = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False)
+    plain.prefix_sharing = False
+    head = SHARED_PROMPTS[0]
+    assert len(stored.encode(head)) >= 32
+    assert stored.generate([head], max_new_tokens=4) == plain.generate([head], max_new_tokens=4)
+    assert stored.last_usage.cached_prompt_tokens == 0
+    extended = [head + " Candidate: go up the stairs. Answer:", head + " Candidate: stop. Is it? Answer:"]
+    for prompt in extended:  # one prompt per call: only the store can share anything
+        assert stored.generate([prompt], max_new_tokens=6) == plain.generate([prompt], max_new_tokens=6)
+        assert stored.last_usage.cached_prompt_tokens >= 16
+    kwargs = dict(n=3, temperature=1.0, top_p=0.9, max_new_tokens=6, seed=2)
+    assert stored.generate(extended, **kwargs) == plain.generate(extended, **kwargs)
+    assert stored.score(extended, [" True", " False"]) == pytest.approx(plain.score(extended, [" True", " False"]), abs=1e-4)
+    assert stored.last_usage.cached_prompt_tokens > 0
+    choices = [[" True", " False"]] * 2
+    assert sum(stored.score_choices_batch(extended, choices), []) == pytest.approx(
+        sum(plain.score_choices_batch(extended, choices), []), abs=1e-5)
+    assert stored.prefix_store.hits > 0 and stored.prefix_store.tokens <= 4096
+    stored.clear_prefix_cache()
+    assert stored.prefix_store.tokens == 0
+    stored.generate([extended[0]], max_new_tokens=2)
+    assert stored.last_usage.cached_prompt_tokens == 0
+
+
+def test_prefix_store_budget_evicts_and_results_do_not_change(tiny_dir):
+    small = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=64)
+    off = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=0)
+    assert off.prefix_store is None
+    for prompt in SHARED_PROMPTS + SHARED_PROMPTS[::-1]:
+        assert small.generate([prompt], max_new_tokens=5) == off.generate([prompt], max_new_tokens=5)
+        assert small.prefix_store.tokens <= 64
+    # within one call a shared head is still prefilled once without a cross-call store
+    off.generate(SHARED_PROMPTS, max_new_tokens=2)
+    assert off.last_usage.cached_prompt_tokens > 0

@@ -58,9 +58,16 @@ def test_badly_lettered_options_are_rejected():
 
 
 def test_tfv_and_mev_prompts():
-    tfv = prompts.build_tfv_prompt("Go to the sofa.", OPTIONS, [], prompts.cot_target("sofa", "B"))
-    assert "Candidate: Prediction: sofa. View match: B supports the prediction. Action: B." in tfv
+    cot = prompts.cot_target("sofa", "B")
+    tfv = prompts.build_tfv_prompt("Go to the sofa.", OPTIONS, [], cot)
+    navigation = prompts.build_navigation_prompt("Go to the sofa.", OPTIONS, [], in_context_example=False)
+    # the navigation prompt, the candidate as its output, then the question
+    assert tfv == navigation + cot + "\n" + prompts.TFV_QUESTION
     assert tfv.endswith("Answer:")
+    with_example = prompts.build_tfv_prompt("Go to the sofa.", OPTIONS, [], cot, in_context_example=True)
+    assert with_example.startswith(prompts.build_navigation_prompt("Go to the sofa.", OPTIONS, []))
+    with pytest.raises(ValueError, match="Output:"):
+        prompts.tfv_prompt_from_navigation("not a navigation prompt", cot)
     assert prompts.tfv_target(True) == " True" and prompts.tfv_target(False) == " False"
     masked = prompts.mask_entity("Walk past the Sofa and stop at the bathroom  door.", "bathroom door")
     assert masked == "Walk past the Sofa and stop at the [MASK]."

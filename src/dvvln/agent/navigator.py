@@ -85,8 +85,10 @@ class Navigator:
         if not contexts:
             return []
         selector = self.selector
+        for context in contexts:
+            context.navigation_prompt = self.prompt(context)
         outputs = self.backend.generate(
-            [self.prompt(c) for c in contexts], n=selector.samples, temperature=selector.temperature,
+            [c.navigation_prompt for c in contexts], n=selector.samples, temperature=selector.temperature,
             top_p=self.config.top_p if selector.temperature > 0 else 1.0,
             max_new_tokens=self.config.max_new_tokens, stop=("\n",), seed=derive_seed(self.config.seed, "navigate"),
         )

@@ -9,6 +9,10 @@ Formats (paper, section III-B):
     Input: Instruction: {I} Observation: [A. stop, B. go forward to <...>] History: {H}
     Output: Prediction: {landmark}. View match: {X} supports the prediction. Action: {X}.
 
+TFV (True-False verification) is the navigation prompt, the candidate as its output and
+a question; MEV (masked-entity verification) has its own task line, since its
+instruction is masked.
+
 Every prompt ends with a cue (``Output:``, ``Answer:``, ``Masked entity:``) and every
 target starts with a space, so ``prompt + target`` is the text the model is trained on
 and generation continues exactly where training supervised it.
@@ -41,10 +45,8 @@ _TASK_LINES = {
     "cot": NAVIGATION_TASK_LINE,
 }
 
-TFV_TASK_LINE = (
-    "Check a navigation decision. Given the instruction, history, observation and a "
-    "candidate, answer True if the candidate is the correct next step, else False."
-)
+TFV_QUESTION = "Is this output the correct next step? Answer:"
+"""Asked after a candidate's chain of thought, appended to the navigation prompt itself."""
 
 MEV_TASK_LINE = (
     "One landmark of the instruction is hidden as [MASK]. Assume the candidate action "
@@ -183,17 +185,24 @@ def build_tfv_prompt(
     observation_options: Sequence[str],
     history: Sequence[str],
     candidate_cot: str,
+    in_context_example: bool = False,
 ) -> str:
-    """True-False verification of one candidate chain of thought; target " True"/" False"."""
-    candidate = " ".join(candidate_cot.split())
-    return "\n".join(
-        [
-            TFV_TASK_LINE,
-            format_input(instruction, observation_options, history),
-            f"Candidate: {candidate}",
-            "Is the candidate the correct next step? Answer:",
-        ]
-    )
+    """True-False verification of one candidate chain of thought; target " True"/" False".
+
+    The prompt is the navigation prompt, the candidate as its output, then the
+    question: it starts with exactly the tokens the K samples were drawn from, so a
+    backend that keeps prompt states across calls computes only the candidate and
+    the question (see :mod:`dvvln.llm.prefix_cache`).
+    """
+    navigation = build_navigation_prompt(instruction, list(observation_options), list(history), in_context_example)
+    return tfv_prompt_from_navigation(navigation, candidate_cot)
+
+
+def tfv_prompt_from_navigation(navigation_prompt: str, candidate_cot: str) -> str:
+    """:func:`build_tfv_prompt` from the navigation prompt the candidate answered."""
+    if not navigation_prompt.endswith("Output:"):
+        raise ValueError("a TFV prompt extends a navigation prompt, which ends with 'Output:'")
+    return f"{navigation_prompt} {' '.join(candidate_cot.split())}\n{TFV_QUESTION}"
 
 
 def tfv_target(is_correct: bool) -> str:

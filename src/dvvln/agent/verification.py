@@ -14,7 +14,13 @@ from typing import Optional, Protocol, Sequence
 
 from dvvln.agent.entities import salient_entities
 from dvvln.agent.parser import parse_entity_answer, parse_true_false
-from dvvln.agent.prompts import build_mev_prompt, build_tfv_prompt, mask_entity, normalize_entity
+from dvvln.agent.prompts import (
+    build_mev_prompt,
+    build_tfv_prompt,
+    mask_entity,
+    normalize_entity,
+    tfv_prompt_from_navigation,
+)
 from dvvln.env.observations import Observation
 from dvvln.llm.base import LLMBackend
 from dvvln.llm.choices import score_choices
@@ -30,6 +36,8 @@ class DecisionContext:
     observation: Observation
     history: list[str]
     entities: list[str] = field(default_factory=list)
+    #: the prompt the candidates were sampled from (set by the navigator); TFV extends it
+    navigation_prompt: str = ""
     #: masked instructions by entity count, computed once per decision (see MaskedEntityVerifier.masked)
     masked_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -100,6 +108,8 @@ class TrueFalseVerifier:
         self.stats = VerifierStats()
 
     def prompt(self, context: DecisionContext, candidate: Candidate) -> str:
+        if context.navigation_prompt:
+            return tfv_prompt_from_navigation(context.navigation_prompt, candidate.cot)
         return build_tfv_prompt(context.instruction, context.option_texts, context.history, candidate.cot)
 
     def verify(self, backend, items, seed):

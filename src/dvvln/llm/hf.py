@@ -32,6 +32,7 @@ from dvvln.llm.adapters import (
     resolve_device,
 )
 from dvvln.llm.base import TokenUsage
+from dvvln.llm.prefix_cache import PrefixStore
 from dvvln.llm.util import apply_chat_template, check_generate_args, common_prefix_length, cut_at_stop, row_seed, UsageAccounting
 
 
@@ -51,6 +52,10 @@ NUCLEUS_TOP_K = 256
 
 MIN_SHARED_PREFIX = 16
 """Tokens two prompts must share before their common prefix is prefilled once."""
+
+DEFAULT_PREFIX_CACHE_TOKENS = 32768
+"""Prompt tokens whose KV states the HF backend keeps across calls (about 0.7 GiB for
+SmolLM2-135M in bf16); 0 turns the cross-call store off."""
 
 
 def shared_prefix_lengths(sequences: Sequence[Sequence[int]], min_shared: int = MIN_SHARED_PREFIX) -> list[int]:
@@ -83,6 +88,15 @@ def _new_cache(model):
         return DynamicCache()
 
 
+def _plain_dynamic_layers(cache) -> bool:
+    """True when every layer of ``cache`` is a plain growing key/value layer, the only
+    kind whose states the prefix store can cut out per row and put back."""
+    from transformers.cache_utils import DynamicLayer
+
+    layers = getattr(cache, "layers", None)
+    return bool(layers) and all(type(layer) is DynamicLayer for layer in layers)
+
+
 def _cache_keyword(model) -> str:
     """transformers 5.2x renamed ``past_key_values`` to ``cache``; support both."""
     import inspect
@@ -112,6 +126,7 @@ class HFBackend(UsageAccounting):
         autocast: bool | str = "auto",
         max_batch_tokens: int = 32768,
         name: Optional[str] = None,
+        prefix_cache_tokens: int = DEFAULT_PREFIX_CACHE_TOKENS,
     ) -> None:
         if threads is not None:
             if threads < 1:
@@ -127,7 +142,7 @@ class HFBackend(UsageAccounting):
             self.source = str(model)
         else:
             self.source = str((self.adapter_config or {}).get("base_model", "embedded"))
-        self._setup(loaded, tokenizer, batch_size, autocast, max_batch_tokens, name)
+        self._setup(loaded, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens)
 
     @classmethod
     def from_model(
@@ -138,17 +153,19 @@ class HFBackend(UsageAccounting):
         autocast: bool | str = False,
         max_batch_tokens: int = 32768,
         name: str = "hf:in-memory",
+        prefix_cache_tokens: int = 0,
     ) -> "HFBackend":
-        """Wrap a model already in memory (e.g. mid-training evaluation)."""
+        """Wrap a model already in memory (e.g. mid-training evaluation). No
+        cross-call prefix store by default: the weights may change between calls."""
         backend = cls.__new__(cls)
         backend.source = name
         backend.adapter = None
         backend.adapter_config = None
         prepare_tokenizer(tokenizer)
-        backend._setup(model, tokenizer, batch_size, autocast, max_batch_tokens, name)
+        backend._setup(model, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens)
         return backend
 
-    def _setup(self, model, tokenizer, batch_size, autocast, max_batch_tokens, name) -> None:
+    def _setup(self, model, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if max_batch_tokens < 1:
@@ -178,11 +195,38 @@ class HFBackend(UsageAccounting):
             eos.add(int(tokenizer.eos_token_id))
         self._eos = eos
         self._max_positions = int(getattr(model.config, "max_position_embeddings", 1 << 30))
-        #: Prefill a head shared by several prompts once (see ``_prefill``).
+        #: Prefill a head shared by several prompts once (see ``_prefill``); off also
+        #: turns off the cross-call store.
         self.prefix_sharing = True
+        #: KV states of recent prompts for later calls that start the same way
+        #: (None: only heads shared within one call are reused).
+        self.prefix_store: Optional[PrefixStore] = PrefixStore(prefix_cache_tokens) if prefix_cache_tokens else None
+        self._call_store: Optional[PrefixStore] = None
+        self._store_supported: Optional[bool] = None  # plain (non-sliding) dynamic KV layers, checked once
         self._cached_in_call = 0  # prompt tokens served by shared heads in the current call
 
     # ------------------------------------------------------------------ helpers
+
+    def clear_prefix_cache(self) -> None:
+        """Forget the stored prompt states (needed after changing the weights)."""
+        if self.prefix_store is not None:
+            self.prefix_store.clear()
+
+    @contextlib.contextmanager
+    def _call_scope(self):
+        """One public call: reset the reuse count and pick the store shared heads go
+        to (the cross-call one, or a store of this call's heads only)."""
+        self._cached_in_call = 0
+        if not self.prefix_sharing:
+            self._call_store = None
+        elif self.prefix_store is not None:
+            self._call_store = self.prefix_store
+        else:
+            self._call_store = PrefixStore(1 << 62)
+        try:
+            yield
+        finally:
+            self._call_store = None
 
     def info(self) -> dict[str, Any]:
         """What is loaded, for ``dvvln model info`` and run records."""
@@ -302,8 +346,7 @@ class HFBackend(UsageAccounting):
         reasons: list[list[str]] = [[] for _ in prompts]
         # One autocast scope for the whole call: its cache then holds the bf16 copies
         # of the weights across decode steps instead of re-casting them every step.
-        self._cached_in_call = 0
-        with self._precision():
+        with self._call_scope(), self._precision():
             self._generate_chunks(prompts, encoded, samples, seed, temperature, top_p,
                                   max_new_tokens, stop, usage, results, reasons)
         usage.cached_prompt_tokens = self._cached_in_call
@@ -398,52 +441,90 @@ class HFBackend(UsageAccounting):
         """KV cache, logits of the last ``keep`` positions, attention mask and next
         positions for a batch of prompts.
 
-        When prompts share a head (``shared_prefix_lengths``), each distinct head is
-        prefilled once and its cache rows are copied to the prompts that share it;
-        only the tails are computed per prompt. A row is then
-        ``[pad][head][pad][tail]``: the mask skips both pads and positions count
-        only real tokens, so the model sees the same sequence as in one pass.
-        ``min_tail[i]`` keeps at least that many of row i's last tokens in its tail
-        (scoring needs logits there); the default is one.
+        With prefix sharing on, a head shared by several prompts of the batch
+        (``shared_prefix_lengths``) is prefilled once into the call's prefix store,
+        and every prompt then starts from the longest stored prefix it has -- from
+        this call or, with a cross-call store, an earlier one -- computing only its
+        tail. ``min_tail[i]`` keeps at least that many of row i's last tokens in its
+        tail (scoring needs logits there); the default is one.
         """
-        tails_needed = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
-        shared = shared_prefix_lengths(prompt_ids) if self.prefix_sharing else [0] * len(prompt_ids)
-        shared = [min(s, len(ids) - need) for s, ids, need in zip(shared, prompt_ids, tails_needed)]
-        shared = [s if s >= MIN_SHARED_PREFIX else 0 for s in shared]
-        heads: dict[tuple[int, ...], int] = {}
-        for ids, length in zip(prompt_ids, shared):
-            if length:
-                heads.setdefault(tuple(ids[:length]), len(heads))
-        members = sum(1 for length in shared if length)
-        if len(heads) == 0 or len(heads) == members or any(
-                len(ids) <= need for ids, need in zip(prompt_ids, tails_needed)):
-            ids, mask, positions = self._left_pad(prompt_ids)
-            cache = _new_cache(self.model)
-            logits = self._forward(ids, mask, positions, cache, logits_to_keep=keep)
-            return cache, logits[:, -1, :] if keep == 1 else logits, mask, positions[:, -1:] + 1
-        # prompts without a shared head keep all but their tail as a head of their own
-        row_heads, tails = [], []
-        head_rows = [list(head) for head in heads]
-        for ids, length, need in zip(prompt_ids, shared, tails_needed):
-            if length:
-                row_heads.append(heads[tuple(ids[:length])])
-            else:
-                length = len(ids) - need
-                row_heads.append(len(head_rows))
-                head_rows.append(list(ids[:length]))
-            tails.append(list(ids[length:]))
-        head_ids, head_mask, head_positions = self._left_pad(head_rows)
+        needs = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
+        store = self._call_store
+        if store is not None and self._store_supported is not False:
+            shared = shared_prefix_lengths(prompt_ids)
+            members: dict[tuple[int, ...], int] = {}
+            for ids, length, need in zip(prompt_ids, shared, needs):
+                length = min(length, len(ids) - need)
+                if length >= MIN_SHARED_PREFIX:
+                    head = tuple(ids[:length])
+                    members[head] = members.get(head, 0) + 1
+            # a head is worth its own forward when several prompts share it and it is
+            # not (nearly) all in the store already
+            missing = [list(h) for h, count in members.items()
+                       if count > 1 and len(h) - store.match(h)[0] >= MIN_SHARED_PREFIX]
+            forwarded = 0
+            if missing:
+                forwarded = self._forward_rows(missing, [1] * len(missing), 1, store, keep_rows=True)[4]
+            cache, logits, mask, positions, _, reused = self._forward_rows(
+                prompt_ids, needs, keep, store, keep_rows=store is self.prefix_store)
+            self._cached_in_call += reused - forwarded
+            return cache, logits, mask, positions
+        cache, logits, mask, positions, _, _ = self._forward_rows(prompt_ids, needs, keep, None, keep_rows=False)
+        return cache, logits, mask, positions
+
+    def _forward_rows(self, prompt_ids, needs, keep: int, store: Optional[PrefixStore], keep_rows: bool):
+        """One forward of a batch whose rows start from their stored prefixes.
+
+        A row is ``[pad][stored prefix][pad][rest]``: the mask skips both pads and
+        positions count only real tokens, so the model sees the same sequence as in
+        one pass. ``keep_rows`` puts every row's full states into the store.
+        Returns (cache, logits, mask, next positions, tokens computed, tokens reused).
+        """
+        matches = []
+        for ids, need in zip(prompt_ids, needs):
+            length, entry = store.match(ids, len(ids) - need) if store is not None else (0, None)
+            matches.append((length, entry) if length >= MIN_SHARED_PREFIX else (0, None))
         cache = _new_cache(self.model)
-        self._forward(head_ids, head_mask, head_positions, cache, logits_to_keep=1)
-        expand = torch.tensor(row_heads, dtype=torch.long, device=self.device)
-        cache.batch_select_indices(expand)
-        tail_ids, tail_mask, _ = self._left_pad(tails)
-        mask = torch.cat([head_mask[expand], tail_mask], dim=1)
-        positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, -tail_ids.shape[1]:]
-        logits = self._forward(tail_ids, mask, positions, cache, logits_to_keep=keep)
-        self._cached_in_call += sum(len(ids) for ids in prompt_ids) - sum(len(t) for t in tails) - sum(
-            len(row) for row in head_rows)
-        return cache, logits[:, -1, :] if keep == 1 else logits, mask, positions[:, -1:] + 1
+        past_width = max(length for length, _ in matches)
+        if past_width == 0:
+            ids, mask, positions = self._left_pad(prompt_ids)
+            tails = prompt_ids
+        else:
+            tails = [list(ids[length:]) for ids, (length, _) in zip(prompt_ids, matches)]
+            past_mask = torch.zeros((len(prompt_ids), past_width), dtype=torch.long)
+            layers = len(next(entry for _, entry in matches if entry is not None).keys)
+            for layer in range(layers):
+                keys = values = None
+                for row, (length, entry) in enumerate(matches):
+                    if entry is None:
+                        continue
+                    k, v = entry.keys[layer], entry.values[layer]
+                    if keys is None:
+                        shape = (len(prompt_ids), k.shape[0], past_width, k.shape[2])
+                        keys = torch.zeros(shape, dtype=k.dtype, device=k.device)
+                        values = torch.zeros(shape, dtype=v.dtype, device=v.device)
+                    keys[row, :, past_width - length :] = k[:, :length]
+                    values[row, :, past_width - length :] = v[:, :length]
+                cache.update(keys, values, layer)
+            for row, (length, entry) in enumerate(matches):
+                if entry is not None:
+                    past_mask[row, past_width - length :] = 1
+                    store.touch(entry, length)
+            ids, tail_mask, _ = self._left_pad(tails)
+            mask = torch.cat([past_mask.to(self.device), tail_mask], dim=1)
+            positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, -ids.shape[1]:]
+        logits = self._forward(ids, mask, positions, cache, logits_to_keep=keep)
+        if self._store_supported is None:
+            self._store_supported = _plain_dynamic_layers(cache)
+        if keep_rows and store is not None and self._store_supported:
+            valid = mask.bool()
+            for row, sequence in enumerate(prompt_ids):
+                where = valid[row]
+                store.add(sequence, [layer.keys[row][:, where] for layer in cache.layers],
+                          [layer.values[row][:, where] for layer in cache.layers])
+        computed = sum(len(t) for t in tails)
+        reused = sum(length for length, _ in matches)
+        return cache, logits[:, -1, :] if keep == 1 else logits, mask, positions[:, -1:] + 1, computed, reused
 
     def _hit_stop(self, tokens: list[int], stop: tuple[str, ...]) -> bool:
         text = self.tokenizer.decode(tokens, skip_special_tokens=True)
@@ -509,9 +590,8 @@ class HFBackend(UsageAccounting):
                     f"the model's {self._max_positions} positions"
                 )
         lengths = [len(pairs[i][0]) + len(pairs[i][1]) for i in work]
-        self._cached_in_call = 0
         order = self._sharing_order([pairs[i][0] + pairs[i][1] for i in work])
-        with self._precision():
+        with self._call_scope(), self._precision():
             for chunk in self._chunks(lengths, 1, order):
                 members = [work[k] for k in chunk]
                 values = self._score_batch([pairs[i] for i in members])
@@ -566,10 +646,9 @@ class HFBackend(UsageAccounting):
         if fast:
             started = time.perf_counter()
             usage = TokenUsage(calls=1, prompts=len(fast))
-            self._cached_in_call = 0
             contexts = [context for _, context, _ in fast]
             chunks = self._chunks([len(context) for context in contexts], 1, self._sharing_order(contexts))
-            with self._precision():
+            with self._call_scope(), self._precision():
                 for chunk in chunks:
                     batch = [fast[k] for k in chunk]
                     log_rows = self._next_token_logprobs([context for _, context, _ in batch])
