@@ -13,8 +13,12 @@ run interleaved, ``--rounds`` times, and the per-mode median is reported.
 off (``within call``: only heads shared inside one call are prefilled once) and with
 all prefix reuse off (``no reuse``), to show what each saves; ratios are against
 greedy with everything on. The store is emptied before every run, so no mode starts
-from the prompts another one left. ``--episodes-mode`` adds the end-to-end measure (whole episodes, s per
-decision actually taken).
+from the prompts another one left.
+
+``expert %`` is how often a mode picked the expert's action at those states (teacher
+forced step accuracy): on the same decisions it separates the selectors far more
+tightly than SR over a few episodes. ``--episodes-mode`` adds the end-to-end measure
+(whole episodes, s per decision actually taken).
 """
 
 from __future__ import annotations
@@ -30,10 +34,11 @@ from dvvln.eval.experiments import run_one
 from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
 
 
-def reference_contexts(data, navigator) -> list:
-    """Decision contexts along the reference paths (one per step, stop included)."""
+def reference_contexts(data, navigator) -> tuple[list, list[str]]:
+    """Decision contexts along the reference paths (one per step, stop included) and
+    the expert's letter at each."""
     env = NavEnv(data.episodes, data.graphs, data.observer)
-    contexts = []
+    contexts, expert = [], []
     while not env.all_done:
         actions = {}
         for i in env.active:
@@ -45,8 +50,9 @@ def reference_contexts(data, navigator) -> list:
             nxt = path[state.moves + 1] if state.moves + 1 < len(path) else None
             option = observation.option_for_viewpoint(nxt) or observation.option_for_viewpoint(None)
             actions[i] = option.letter
+            expert.append(option.letter)
         env.step(actions)
-    return contexts
+    return contexts, expert
 
 
 def main() -> None:
@@ -75,7 +81,7 @@ def main() -> None:
     store = backend.prefix_store
     suffix = {"on": "", "call": " (within call)", "off": " (no reuse)"}
     modes = args.modes.split(",")
-    contexts = reference_contexts(data, make_navigator(backend, settings))
+    contexts, expert = reference_contexts(data, make_navigator(backend, settings))
     batches = [contexts[i:i + args.batch] for i in range(0, len(contexts), args.batch)]
     timings: dict[str, list[float]] = {}
     details: dict[str, dict] = {}
@@ -90,26 +96,26 @@ def main() -> None:
                 navigator = make_navigator(backend, settings)
                 before_calls, before_cached = backend.usage.calls, backend.usage.cached_prompt_tokens
                 begin = time.perf_counter()
-                for batch in batches:
-                    navigator.decide(batch)
+                letters = [d.letter for batch in batches for d in navigator.decide(batch)]
                 timings.setdefault(label, []).append((time.perf_counter() - begin) / len(contexts))
                 counts = navigator.counts
                 details[label] = {
                     "calls": (backend.usage.calls - before_calls) / len(contexts),
                     "cached": backend.usage.cached_prompt_tokens - before_cached,
                     "verified": counts.get("verified_decisions", 0), "agreed": counts.get("skipped_verification", 0),
+                    "accuracy": 100.0 * sum(a == b for a, b in zip(letters, expert)) / len(expert),
                 }
     backend.prefix_sharing, backend.prefix_store = True, store
     base = statistics.median(timings[modes[0] if "greedy" not in modes else "greedy"])
     print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
           f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")
     print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'calls/dec':>9} {'verified':>8} {'agreed':>7} "
-          f"{'reused tok':>10}")
+          f"{'reused tok':>10} {'expert %':>8}")
     for label, values in timings.items():
         per = statistics.median(values)
         d = details[label]
         print(f"{label:<24} {per:>10.3f} {per / base:>8.2f}x {d['calls']:>9.2f} {d['verified']:>8} {d['agreed']:>7} "
-              f"{d['cached']:>10}")
+              f"{d['cached']:>10} {d['accuracy']:>8.1f}")
     if args.episodes_mode:
         print("\nwhole episodes (trajectories differ by mode):")
         with tempfile.TemporaryDirectory() as tmp:

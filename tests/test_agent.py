@@ -163,3 +163,22 @@ def test_best_index_rule():
 def test_unknown_selector():
     with pytest.raises(ValueError, match="unknown selector"):
         make_selector("best")
+
+
+@pytest.mark.parametrize("example", [True, False])
+def test_tfv_prompts_extend_the_prompt_the_candidates_came_from(line_world, example):
+    """So a backend with a prefix store computes only the candidate and the question."""
+    seen = []
+
+    def tfv(letter, index, prompt):
+        seen.append(prompt)
+        return " True"
+
+    backend = RuleBackend(nav=lambda p: [cot("B"), cot("C")], tfv=tfv, mev=lambda *a: " door")
+    navigator = Navigator(backend, make_selector("tfv", K=2, P=1), config=NavigatorConfig(in_context_example=example))
+    contexts = _contexts(line_world, navigator)
+    navigator.decide(contexts)
+    navigation = navigator.prompt(contexts[0])
+    assert contexts[0].navigation_prompt == navigation
+    assert len(seen) == 2 and all(p.startswith(navigation + " Prediction:") for p in seen)
+    assert ("Walk past the sofa and stop at the bathroom door." in navigation) is example
