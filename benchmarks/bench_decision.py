@@ -67,6 +67,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--backend", choices=("hf", "vllm"), default="hf",
+                        help="vllm: in process, its own prefix cache (emptied before every run); --sharing on only")
+    parser.add_argument("--eager", action="store_true", help="vllm: no graph compilation (saves minutes on a CPU)")
     parser.add_argument("--sharing", choices=("all", "on", "call", "off"), default="on")
     parser.add_argument("--episodes-mode", action="store_true", help="also time whole episodes")
     args = parser.parse_args()
@@ -76,9 +79,15 @@ def main() -> None:
     root = resolve_data_root(args.data)
     settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=1)
     data = load_eval_data(root, settings)
-    backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
+    if args.backend == "vllm":
+        if args.sharing != "on":
+            parser.error("--sharing variants are HF backend settings; use --sharing on with --backend vllm")
+        backend = make_backend("vllm", model=args.model, adapter=None if args.adapter == "none" else args.adapter,
+                               enforce_eager=args.eager)
+    else:
+        backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     variants = {"all": ("on", "call", "off"), "on": ("on",), "call": ("call",), "off": ("off",)}[args.sharing]
-    store = backend.prefix_store
+    store = getattr(backend, "prefix_store", None)
     suffix = {"on": "", "call": " (within call)", "off": " (no reuse)"}
     modes = args.modes.split(",")
     contexts, expert = reference_contexts(data, make_navigator(backend, settings))
@@ -88,8 +97,9 @@ def main() -> None:
     for _ in range(args.rounds):
         for mode in modes:
             for sharing in variants:
-                backend.prefix_sharing = sharing != "off"
-                backend.prefix_store = store if sharing == "on" else None
+                if args.backend == "hf":
+                    backend.prefix_sharing = sharing != "off"
+                    backend.prefix_store = store if sharing == "on" else None
                 backend.clear_prefix_cache()
                 settings.selector = mode
                 label = mode + suffix[sharing]
@@ -105,7 +115,8 @@ def main() -> None:
                     "verified": counts.get("verified_decisions", 0), "agreed": counts.get("skipped_verification", 0),
                     "accuracy": 100.0 * sum(a == b for a, b in zip(letters, expert)) / len(expert),
                 }
-    backend.prefix_sharing, backend.prefix_store = True, store
+    if args.backend == "hf":
+        backend.prefix_sharing, backend.prefix_store = True, store
     base = statistics.median(timings[modes[0] if "greedy" not in modes else "greedy"])
     print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
           f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")

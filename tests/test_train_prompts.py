@@ -86,3 +86,12 @@ def test_mask_entity_matches_whole_words_only():
 
 def test_normalize_entity():
     assert prompts.normalize_entity("  The Bathroom-Door. ") == "the bathroom door"
+
+
+def test_tfv_prompt_style_tells_the_layouts_apart():
+    current = prompts.build_tfv_prompt("Go to the sofa.", OPTIONS, [], prompts.cot_target("sofa", "B"))
+    assert prompts.tfv_prompt_style(current) == prompts.TFV_PROMPT_STYLE
+    earlier = ("Check a navigation decision. ...\nInput: Instruction: Go to the sofa. Observation: [A. stop] History: none.\n"
+               "Candidate: Prediction: sofa. View match: B supports the prediction. Action: B.\n"
+               "Is the candidate the correct next step? Answer:")
+    assert prompts.tfv_prompt_style(earlier) == "task-line"

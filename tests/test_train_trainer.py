@@ -90,6 +90,7 @@ def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
     assert meta["method"] == "normbias" and meta["trainable_parameters"] == count
     assert meta["base_model"] == str(Path(tiny_model).resolve()) and meta["seed"] == 0
     assert meta["in_context_example"] is False  # evaluation builds its prompts the same way
+    assert "tfv_prompt" not in meta  # no TFV records, nothing to record
 
 
 def test_evaluation_prompts_follow_the_adapter():
@@ -111,6 +112,32 @@ def test_evaluation_prompts_follow_the_adapter():
     assert prompt_example_for(older, default) is False
     assert prompt_example_for(with_example, default) is True
     assert prompt_example_for(trained, EvalSettings(in_context_example=True)) is True
+
+
+def test_an_adapter_trained_on_the_earlier_tfv_prompt_is_flagged(tiny_model, train_file, tmp_path):
+    import warnings
+    from types import SimpleNamespace
+
+    from dvvln.eval.setup import EvalSettings, make_navigator
+
+    records = [json.loads(line) for line in Path(train_file).read_text().splitlines()]
+    cot = next(r for r in records if r["task"] == "cot")
+    tfv = dict(cot, task="tfv", target=" True",
+               prompt=cot["prompt"] + " Prediction: x. View match: B supports the prediction. Action: B.\n"
+               + prompts.TFV_QUESTION)
+    with_tfv = tmp_path / "with_tfv.jsonl"
+    with_tfv.write_text("\n".join(json.dumps(r) for r in records + [tfv]) + "\n")
+    result = train(_config(tiny_model, with_tfv, tmp_path / "run", steps=1, tasks=("cot", "tfv")), progress=False,
+                   log=lambda _: None)
+    meta = json.loads((result.adapter / "adapter_config.json").read_text())
+    assert meta["tfv_prompt"] == prompts.TFV_PROMPT_STYLE
+    earlier = SimpleNamespace(adapter="old", adapter_config={"tfv_prompt": "task-line"})
+    with pytest.warns(UserWarning, match="task-line"):
+        make_navigator(earlier, EvalSettings(selector="dual"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_navigator(earlier, EvalSettings(selector="greedy"))  # no TFV in greedy: nothing to say
+        make_navigator(SimpleNamespace(adapter="new", adapter_config=meta), EvalSettings(selector="dual"))
 
 
 def test_reloaded_adapter_reproduces_trained_logits(tiny_model, train_file, tmp_path):

@@ -205,6 +205,17 @@ def tfv_prompt_from_navigation(navigation_prompt: str, candidate_cot: str) -> st
     return f"{navigation_prompt} {' '.join(candidate_cot.split())}\n{TFV_QUESTION}"
 
 
+TFV_PROMPT_STYLE = "navigation+candidate"
+"""The current TFV layout, recorded in the adapters trained on it. The first one
+("task-line": its own task line, then the input, ``Candidate: ...``) shared no tokens
+with the navigation prompt."""
+
+
+def tfv_prompt_style(prompt: str) -> str:
+    """Which TFV layout a prompt has: the current one or the earlier "task-line"."""
+    return TFV_PROMPT_STYLE if prompt.rstrip().endswith(TFV_QUESTION) else "task-line"
+
+
 def tfv_target(is_correct: bool) -> str:
     return " True" if is_correct else " False"
 

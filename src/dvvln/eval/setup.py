@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
 
 from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
 from dvvln.agent.navigator import Navigator, NavigatorConfig
+from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import make_selector
 from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
@@ -120,6 +122,12 @@ def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
 
 
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
+    adapter_config = getattr(backend, "adapter_config", None) or {}
+    style = adapter_config.get("tfv_prompt")
+    if style is not None and style != TFV_PROMPT_STYLE and settings.selector not in ("greedy", "vote", "mev"):
+        warnings.warn(f"adapter {getattr(backend, 'adapter', '?')} learned the {style!r} TFV prompt, not the current "
+                      f"{TFV_PROMPT_STYLE!r} one: its True/False judgements will be off; retrain it on labels "
+                      "written by this version (`dvvln labels ... --verifier`)", stacklevel=2)
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
                              temperature=settings.temperature, verify_temperature=settings.verify_temperature)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,

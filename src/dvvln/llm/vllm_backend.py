@@ -94,6 +94,10 @@ class VLLMBackend(UsageAccounting):
 
     # ------------------------------------------------------------------ helpers
 
+    def clear_prefix_cache(self) -> None:
+        """Empty vLLM's prefix cache (benchmarks start every mode from nothing)."""
+        self.llm.reset_prefix_cache()
+
     def info(self) -> dict[str, Any]:
         return {"name": self.name, "model_dir": str(self.model_dir), "adapter": self.adapter,
                 "max_model_len": self.max_model_len,

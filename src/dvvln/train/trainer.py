@@ -33,7 +33,7 @@ from typing import Any, Callable, Optional, Sequence
 import torch
 import torch.nn.functional as F
 
-from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE
+from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE, tfv_prompt_style
 from dvvln.llm.adapters import (
     LORA_WEIGHTS,
     apply_normbias,
@@ -476,6 +476,10 @@ def train(
     # records whether its cot prompts carried the in-context example.
     adapter_meta = {"in_context_example": any(
         IN_CONTEXT_EXAMPLE in r.get("prompt", "") for r in records if r.get("task") in ("cot", "pred", "vm", "act"))}
+    # ... and which TFV prompt its verifier learned (the format changed once)
+    tfv_prompts = [r.get("prompt", "") for r in records if r.get("task") == "tfv"]
+    if tfv_prompts:
+        adapter_meta["tfv_prompt"] = tfv_prompt_style(tfv_prompts[0])
     model, tokenizer, trainable = prepare_model(config)
     log(f"trainable parameters: {trainable:,} ({config.method})")
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
