@@ -1,0 +1,56 @@
+"""Greedy step accuracy of an adapter on labelled steps (teacher forced: the expert's
+history), beside chance and the go-forward rule with an oracle stop; with
+``--verifiers``, also how well its verifiers do on the labelled TFV and MEV records:
+TFV accuracy of p(True) > 0.5 (balanced over the True and False records) and MEV
+exact recovery of the masked entity under the expert's action.
+
+    python benchmarks/step_accuracy.py --labels runs/labels3/r2r_val_seen.jsonl --adapter r2r --limit 300 --verifiers
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from dvvln.agent.parser import parse_entity_answer
+from dvvln.agent.prompts import normalize_entity
+from dvvln.eval.setup import make_backend
+from dvvln.llm.choices import score_choices
+from dvvln.train.data import read_records
+from dvvln.train.evaluate import step_accuracy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--labels", required=True, help="labels JSONL with cot records (dvvln labels --tasks cot)")
+    parser.add_argument("--adapter", default="none")
+    parser.add_argument("--model", default=None)
+    parser.add_argument("--limit", type=int, default=300, help="first N cot records")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--verifiers", action="store_true", help="also score the TFV and MEV records")
+    args = parser.parse_args()
+    records = read_records(args.labels, tasks=("cot",), limit=args.limit)
+    backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
+    report = step_accuracy(backend, records)
+    report = {k: v for k, v in report.items() if k != "examples"}
+    if args.verifiers:
+        tfv = read_records(args.labels, tasks=("tfv",), limit=args.limit)
+        p_true = [p for p, _ in score_choices(backend, [r["prompt"] for r in tfv], [[" True", " False"]] * len(tfv))]
+        by_label = {True: [], False: []}
+        for record, p in zip(tfv, p_true):
+            by_label[bool(record["label"])].append(p)
+        report["tfv_records"] = len(tfv)
+        report["tfv_balanced_accuracy"] = 0.5 * (sum(p > 0.5 for p in by_label[True]) / max(1, len(by_label[True]))
+                                                 + sum(p <= 0.5 for p in by_label[False]) / max(1, len(by_label[False])))
+        report["tfv_mean_p_true"] = {str(k): sum(v) / max(1, len(v)) for k, v in by_label.items()}
+        mev = read_records(args.labels, tasks=("mev",), limit=args.limit)
+        answers = backend.generate([r["prompt"] for r in mev], max_new_tokens=8, stop=("\n",))
+        exact = [normalize_entity(parse_entity_answer(a[0])) == normalize_entity(r["masked_entity"])
+                 for r, a in zip(mev, answers)]
+        report["mev_records"] = len(mev)
+        report["mev_exact_recovery"] = sum(exact) / max(1, len(exact))
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
