@@ -116,3 +116,6 @@ def test_embedded_model_with_the_shipped_adapter_navigates_a_tiny_world(tmp_path
     assert metrics["episodes"] == 2
     assert (tmp_path / "run" / "submission.json").is_file()
     assert backend.usage.calls > 0
+    backend.clear_prefix_cache()  # benchmarks empty the cache between modes
+    again = run_one(backend, data, settings, tmp_path / "again")
+    assert again["SR"] == metrics["SR"] and again["episodes"] == 2
