@@ -86,6 +86,8 @@ def test_ablation_table_and_report(line_world, tmp_path):
         assert value == pytest.approx(row["SR"] - rows[0]["SR"], abs=0.01)
         assert f"{row['mode']} SR - greedy: " in table
     assert "SR_minus_greedy" not in rows[0]["paired"]
+    assert "SR_minus_vote" not in rows[0]["paired"]  # the mirror of vote - greedy is not listed again
+    assert "SR_minus_vote" in rows[2]["paired"]
     assert json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"][0]["mode"] == "greedy"
     page = build_report(tmp_path / "abl").read_text()
     assert "Trace viewer" in page and "data:image/png;base64" in page

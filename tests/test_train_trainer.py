@@ -132,11 +132,13 @@ def test_an_adapter_trained_on_the_earlier_tfv_prompt_is_flagged(tiny_model, tra
     meta = json.loads((result.adapter / "adapter_config.json").read_text())
     assert meta["tfv_prompt"] == prompts.TFV_PROMPT_STYLE
     earlier = SimpleNamespace(adapter="old", adapter_config={"tfv_prompt": "task-line"})
-    with pytest.warns(UserWarning, match="task-line"):
-        make_navigator(earlier, EvalSettings(selector="dual"))
+    for selector in ("dual", "tfv", "dual-ev", "dual-adaptive"):
+        with pytest.warns(UserWarning, match="task-line"):
+            make_navigator(earlier, EvalSettings(selector=selector))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         make_navigator(earlier, EvalSettings(selector="greedy"))  # no TFV in greedy: nothing to say
+        make_navigator(earlier, EvalSettings(selector="mev"))
         make_navigator(SimpleNamespace(adapter="new", adapter_config=meta), EvalSettings(selector="dual"))
 
 

@@ -90,8 +90,8 @@ def paired_differences(out_dir: Path, modes: Sequence[str], data: EvalData, base
     rng = np.random.default_rng(seed)
     for mode in modes:
         for base in baselines:
-            if base == mode or base not in success:
-                continue
+            if base == mode or base not in success or (mode in baselines and baselines.index(mode) < baselines.index(base)):
+                continue  # itself, absent, or the mirror of a margin already listed (greedy - vote = -(vote - greedy))
             common = sorted(set(success[mode]) & set(success[base]))
             if not common:
                 continue

@@ -11,6 +11,7 @@ from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
 from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import make_selector
+from dvvln.agent.verification import TrueFalseVerifier
 from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
@@ -122,14 +123,14 @@ def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
 
 
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
-    adapter_config = getattr(backend, "adapter_config", None) or {}
-    style = adapter_config.get("tfv_prompt")
-    if style is not None and style != TFV_PROMPT_STYLE and settings.selector not in ("greedy", "vote", "mev"):
+    selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
+                             temperature=settings.temperature, verify_temperature=settings.verify_temperature)
+    style = (getattr(backend, "adapter_config", None) or {}).get("tfv_prompt")
+    runs_tfv = any(isinstance(v, TrueFalseVerifier) for v in selector.verifiers)
+    if runs_tfv and style is not None and style != TFV_PROMPT_STYLE:
         warnings.warn(f"adapter {getattr(backend, 'adapter', '?')} learned the {style!r} TFV prompt, not the current "
                       f"{TFV_PROMPT_STYLE!r} one: its True/False judgements will be off; retrain it on labels "
                       "written by this version (`dvvln labels ... --verifier`)", stacklevel=2)
-    selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
-                             temperature=settings.temperature, verify_temperature=settings.verify_temperature)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
                              in_context_example=prompt_example_for(backend, settings), seed=settings.seed)
     return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
