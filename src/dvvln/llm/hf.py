@@ -32,6 +32,7 @@ from dvvln.llm.adapters import (
     resolve_device,
 )
 from dvvln.llm.base import TokenUsage
+from dvvln.llm.kv_cache import DEFAULT_HEADROOM, GrowingLayer, growing_cache, use_gqa_attention
 from dvvln.llm.prefix_cache import PrefixStore
 from dvvln.llm.util import apply_chat_template, check_generate_args, common_prefix_length, cut_at_stop, row_seed, UsageAccounting
 
@@ -45,6 +46,29 @@ def cpu_has_fast_bf16() -> bool:
     except OSError:
         return False
     return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def precast_linear_weights(model) -> int:
+    """Keep bf16 copies of the projection weights, for a model run under bf16 autocast.
+
+    Autocast casts every fp32 weight at the start of each call (its cache lives for
+    one autocast region): for the 135M embedded model that is about 80 ms a call, and
+    a DV-VLN decision makes three calls where a greedy one makes one. A weight cast
+    once gives the same bf16 numbers. Embeddings and norms stay fp32, so the residual
+    stream is unchanged; a tied output head gets its own bf16 copy. Only for a model
+    the backend owns (never one that is being trained). Returns the weights cast."""
+    embeddings = model.get_input_embeddings() if hasattr(model, "get_input_embeddings") else None
+    embedding_weight = getattr(embeddings, "weight", None)
+    count = 0
+    for module in model.modules():
+        if not isinstance(module, torch.nn.Linear) or module.weight.dtype != torch.float32:
+            continue
+        if module.weight is embedding_weight:
+            module.weight = torch.nn.Parameter(module.weight.detach().to(torch.bfloat16), requires_grad=False)
+        else:
+            module.weight.data = module.weight.data.to(torch.bfloat16)
+        count += 1
+    return count
 
 
 NUCLEUS_TOP_K = 256
@@ -79,13 +103,16 @@ def shared_prefix_lengths(sequences: Sequence[Sequence[int]], min_shared: int = 
     return shared
 
 
-def _new_cache(model):
+def _new_cache(model, headroom: int = DEFAULT_HEADROOM):
+    """A DynamicCache whose plain layers grow in place (:mod:`dvvln.llm.kv_cache`);
+    ``headroom``: tokens expected beyond the first update, before any regrowth."""
     from transformers import DynamicCache
 
     try:
-        return DynamicCache(config=model.config)
+        cache = DynamicCache(config=model.config)
     except TypeError:
-        return DynamicCache()
+        cache = DynamicCache()
+    return growing_cache(cache, headroom)
 
 
 def _plain_dynamic_layers(cache) -> bool:
@@ -94,7 +121,7 @@ def _plain_dynamic_layers(cache) -> bool:
     from transformers.cache_utils import DynamicLayer
 
     layers = getattr(cache, "layers", None)
-    return bool(layers) and all(type(layer) is DynamicLayer for layer in layers)
+    return bool(layers) and all(type(layer) in (DynamicLayer, GrowingLayer) for layer in layers)
 
 
 def _cache_keyword(model) -> str:
@@ -143,6 +170,9 @@ class HFBackend(UsageAccounting):
         else:
             self.source = str((self.adapter_config or {}).get("base_model", "embedded"))
         self._setup(loaded, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens)
+        if self.autocast:
+            self.bf16_weights = precast_linear_weights(self.model)
+        self.gqa_attention = use_gqa_attention(self.model)
 
     @classmethod
     def from_model(
@@ -172,6 +202,7 @@ class HFBackend(UsageAccounting):
             raise ValueError(f"max_batch_tokens must be >= 1, got {max_batch_tokens}")
         self.model = model
         self.tokenizer = tokenizer
+        self._parameter_count = count_parameters(model)  # before any bf16 copy of a tied head
         self.device = next(model.parameters()).device
         self.dtype = next(model.parameters()).dtype
         if autocast == "auto":
@@ -204,6 +235,12 @@ class HFBackend(UsageAccounting):
         self._call_store: Optional[PrefixStore] = None
         self._store_supported: Optional[bool] = None  # plain (non-sliding) dynamic KV layers, checked once
         self._cached_in_call = 0  # prompt tokens served by shared heads in the current call
+        #: Samples of a prompt that drew the same tokens share one decoded row
+        #: (off: one row per sample, as a reference); ``decoded_rows`` counts rows x steps.
+        self.merge_samples = True
+        self.decoded_rows = 0
+        self.bf16_weights = 0  # projection weights cast to bf16 once (precast_linear_weights)
+        self.gqa_attention = False  # masked forwards broadcast the KV heads (kv_cache.gqa_sdpa_attention)
 
     # ------------------------------------------------------------------ helpers
 
@@ -234,9 +271,11 @@ class HFBackend(UsageAccounting):
             "name": self.name,
             "source": self.source,
             "architecture": type(self.model).__name__,
-            "parameters": count_parameters(self.model),
+            "parameters": self._parameter_count,
             "dtype": str(self.dtype).replace("torch.", ""),
             "autocast_bf16": self.autocast,
+            "bf16_weights": self.bf16_weights,
+            "gqa_attention": self.gqa_attention,
             "device": str(self.device),
             "threads": torch.get_num_threads(),
             "vocab_size": len(self.tokenizer),
@@ -388,11 +427,6 @@ class HFBackend(UsageAccounting):
         if max_new_tokens == 0:
             return [""] * rows, ["length"] * rows, 0
         cache, logits, mask, next_position = self._prefill(prompt_ids)
-        if samples > 1:
-            cache.batch_repeat_interleave(samples)
-            logits = logits.repeat_interleave(samples, dim=0)
-            mask = mask.repeat_interleave(samples, dim=0)
-            next_position = next_position.repeat_interleave(samples, dim=0)
         generators = None
         if temperature > 0:
             generators = []
@@ -400,12 +434,28 @@ class HFBackend(UsageAccounting):
                 generator = torch.Generator(device="cpu")
                 generator.manual_seed(value)
                 generators.append(generator)
+        # Samples that have drawn the same tokens so far have the same states: they
+        # share one computed row (``owner``) until their draws differ, each still
+        # drawing from its own generator. On DV-VLN's CoTs this halves the rows
+        # decoded (the K samples agree on the template and often on the landmark).
         active = list(range(rows))
+        owner = [row // samples for row in range(rows)]
+        computed = len(prompt_ids)
+        if not self.merge_samples and samples > 1:  # one computed row per sample throughout
+            cache.batch_repeat_interleave(samples)
+            logits = logits.repeat_interleave(samples, dim=0)
+            mask = mask.repeat_interleave(samples, dim=0)
+            next_position = next_position.repeat_interleave(samples, dim=0)
+            owner, computed = list(range(rows)), rows
         outputs: list[list[int]] = [[] for _ in range(rows)]
         finished = ["length"] * rows
         generated = 0
         for step in range(max_new_tokens):
-            tokens = self._choose(logits, active, generators, temperature, top_p)
+            if owner != list(range(computed)):
+                row_logits = logits[torch.tensor(owner, dtype=torch.long, device=logits.device)]
+            else:
+                row_logits = logits
+            tokens = self._choose(row_logits, active, generators, temperature, top_p)
             keep: list[int] = []
             for slot, row in enumerate(active):
                 token = int(tokens[slot])
@@ -420,15 +470,28 @@ class HFBackend(UsageAccounting):
                 keep.append(slot)
             if not keep or step == max_new_tokens - 1:
                 break
-            if len(keep) < len(active):
-                index = torch.tensor(keep, dtype=torch.long, device=self.device)
+            merged: dict[tuple[int, int], int] = {}
+            sources: list[int] = []  # computed row each new computed row continues
+            step_tokens: list[int] = []
+            new_owner: list[int] = []
+            for slot in keep:
+                key = (owner[slot], int(tokens[slot]) if self.merge_samples else slot)
+                if key not in merged:
+                    merged[key] = len(sources)
+                    sources.append(owner[slot])
+                    step_tokens.append(int(tokens[slot]))
+                new_owner.append(merged[key])
+            active = [active[slot] for slot in keep]
+            owner = new_owner
+            if sources != list(range(computed)):
+                index = torch.tensor(sources, dtype=torch.long, device=self.device)
                 cache.batch_select_indices(index)
                 mask = mask[index]
                 next_position = next_position[index]
-                tokens = tokens[index.cpu()]
-                active = [active[slot] for slot in keep]
+            computed = len(sources)
+            self.decoded_rows += computed
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
-            step_ids = tokens.view(-1, 1).to(self.device)
+            step_ids = torch.tensor(step_tokens, dtype=torch.long, device=self.device).view(-1, 1)
             logits = self._forward(step_ids, mask, next_position, cache, logits_to_keep=1)[:, -1, :]
             next_position = next_position + 1
         texts = []
@@ -437,7 +500,8 @@ class HFBackend(UsageAccounting):
             texts.append(cut_at_stop(text, stop)[0])
         return texts, finished, generated
 
-    def _prefill(self, prompt_ids: list[list[int]], keep: int = 1, min_tail: Optional[Sequence[int]] = None):
+    def _prefill(self, prompt_ids: list[list[int]], keep: int = 1, min_tail: Optional[Sequence[int]] = None,
+                 store_rows: bool = True):
         """KV cache, logits of the last ``keep`` positions, attention mask and next
         positions for a batch of prompts.
 
@@ -446,7 +510,9 @@ class HFBackend(UsageAccounting):
         and every prompt then starts from the longest stored prefix it has -- from
         this call or, with a cross-call store, an earlier one -- computing only its
         tail. ``min_tail[i]`` keeps at least that many of row i's last tokens in its
-        tail (scoring needs logits there); the default is one.
+        tail (scoring needs logits there); the default is one. ``store_rows=False``
+        keeps the rows themselves out of the cross-call store (scored verifier
+        prompts are read once; copying their states out costs more than it saves).
         """
         needs = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
         store = self._call_store
@@ -466,7 +532,7 @@ class HFBackend(UsageAccounting):
             if missing:
                 forwarded = self._forward_rows(missing, [1] * len(missing), 1, store, keep_rows=True)[4]
             cache, logits, mask, positions, _, reused = self._forward_rows(
-                prompt_ids, needs, keep, store, keep_rows=store is self.prefix_store)
+                prompt_ids, needs, keep, store, keep_rows=store_rows and store is self.prefix_store)
             self._cached_in_call += reused - forwarded
             return cache, logits, mask, positions
         cache, logits, mask, positions, _, _ = self._forward_rows(prompt_ids, needs, keep, None, keep_rows=False)
@@ -484,28 +550,31 @@ class HFBackend(UsageAccounting):
         for ids, need in zip(prompt_ids, needs):
             length, entry = store.match(ids, len(ids) - need) if store is not None else (0, None)
             matches.append((length, entry) if length >= MIN_SHARED_PREFIX else (0, None))
-        cache = _new_cache(self.model)
         past_width = max(length for length, _ in matches)
         if past_width == 0:
+            cache = _new_cache(self.model)
             ids, mask, positions = self._left_pad(prompt_ids)
             tails = prompt_ids
         else:
             tails = [list(ids[length:]) for ids, (length, _) in zip(prompt_ids, matches)]
+            cache = _new_cache(self.model, headroom=max(len(t) for t in tails) + DEFAULT_HEADROOM)
             past_mask = torch.zeros((len(prompt_ids), past_width), dtype=torch.long)
-            layers = len(next(entry for _, entry in matches if entry is not None).keys)
-            for layer in range(layers):
-                keys = values = None
+            first = next(entry for _, entry in matches if entry is not None)
+            for layer in range(len(first.keys)):
+                k, v = first.keys[layer], first.values[layer]
+                shape = (len(prompt_ids), k.shape[0], past_width, k.shape[2])
+                target = cache.layers[layer] if getattr(cache, "layers", None) else None
+                if isinstance(target, GrowingLayer):
+                    keys, values = target.start(shape, v.dtype, k.device)
+                else:
+                    keys = torch.zeros(shape, dtype=k.dtype, device=k.device)
+                    values = torch.zeros(shape, dtype=v.dtype, device=v.device)
                 for row, (length, entry) in enumerate(matches):
-                    if entry is None:
-                        continue
-                    k, v = entry.keys[layer], entry.values[layer]
-                    if keys is None:
-                        shape = (len(prompt_ids), k.shape[0], past_width, k.shape[2])
-                        keys = torch.zeros(shape, dtype=k.dtype, device=k.device)
-                        values = torch.zeros(shape, dtype=v.dtype, device=v.device)
-                    keys[row, :, past_width - length :] = k[:, :length]
-                    values[row, :, past_width - length :] = v[:, :length]
-                cache.update(keys, values, layer)
+                    if entry is not None:
+                        keys[row, :, past_width - length :] = entry.keys[layer][:, :length]
+                        values[row, :, past_width - length :] = entry.values[layer][:, :length]
+                if not isinstance(target, GrowingLayer):
+                    cache.update(keys, values, layer)
             for row, (length, entry) in enumerate(matches):
                 if entry is not None:
                     past_mask[row, past_width - length :] = 1
@@ -608,7 +677,7 @@ class HFBackend(UsageAccounting):
     def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
         longest = max(len(scored) for _, scored in pairs)
         _, logits, _, _ = self._prefill([context + scored for context, scored in pairs], keep=longest + 1,
-                                        min_tail=[len(scored) + 1 for _, scored in pairs])
+                                        min_tail=[len(scored) + 1 for _, scored in pairs], store_rows=False)
         values = []
         for row, (_, scored) in enumerate(pairs):
             count = len(scored)
@@ -721,5 +790,5 @@ class HFBackend(UsageAccounting):
 
     @torch.no_grad()
     def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
-        _, logits, _, _ = self._prefill(contexts)
+        _, logits, _, _ = self._prefill(contexts, store_rows=False)
         return list(torch.log_softmax(logits, dim=-1).cpu())
