@@ -7,7 +7,8 @@ Same decisions: every mode decides the identical contexts -- the states along th
 episodes' reference paths (instruction, observation, history of expert moves) -- in
 the same lock-step batches of ``--batch`` contexts, so trajectories that differ by mode
 (a mode that stops early has fewer, cheaper decisions) cannot skew the ratio. Modes are
-run interleaved, ``--rounds`` times, and the per-mode median is reported.
+run interleaved, ``--rounds`` times, and the per-mode median is reported, with the
+range of the per-round ratios (each round's time against the baseline of that round).
 
 ``--sharing all`` also runs each mode with the HF backend's cross-call prefix store
 off (``within call``: only heads shared inside one call are prefilled once) and with
@@ -117,16 +118,21 @@ def main() -> None:
                 }
     if args.backend == "hf":
         backend.prefix_sharing, backend.prefix_store = True, store
-    base = statistics.median(timings[modes[0] if "greedy" not in modes else "greedy"])
+    base_label = modes[0] if "greedy" not in modes else "greedy"
+    base = statistics.median(timings[base_label])
     print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
           f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")
-    print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'calls/dec':>9} {'verified':>8} {'agreed':>7} "
-          f"{'reused tok':>10} {'expert %':>8}")
+    print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'per round':>17} {'calls/dec':>9} {'verified':>8} "
+          f"{'agreed':>7} {'reused tok':>10} {'expert %':>8}")
     for label, values in timings.items():
         per = statistics.median(values)
         d = details[label]
-        print(f"{label:<24} {per:>10.3f} {per / base:>8.2f}x {d['calls']:>9.2f} {d['verified']:>8} {d['agreed']:>7} "
-              f"{d['cached']:>10} {d['accuracy']:>8.1f}")
+        # each round's ratio against the baseline timed in the same round: load that
+        # drifts over minutes moves both, so the spread shows the noise left
+        paired = sorted(v / b for v, b in zip(values, timings[base_label]))
+        spread = f"{paired[0]:.2f}-{paired[-1]:.2f}x" if len(paired) > 1 else ""
+        print(f"{label:<24} {per:>10.3f} {per / base:>8.2f}x {spread:>17} {d['calls']:>9.2f} {d['verified']:>8} "
+              f"{d['agreed']:>7} {d['cached']:>10} {d['accuracy']:>8.1f}")
     if args.episodes_mode:
         print("\nwhole episodes (trajectories differ by mode):")
         with tempfile.TemporaryDirectory() as tmp:
