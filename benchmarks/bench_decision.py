@@ -66,6 +66,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--batch", type=int, default=8, help="contexts decided together (lock-step width)")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="hf: most rows (prompts x samples) decoded at once (the backend's batch_size)")
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--backend", choices=("hf", "vllm"), default="hf",
@@ -87,6 +89,8 @@ def main() -> None:
                                enforce_eager=args.eager)
     else:
         backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
+        if args.batch_size:
+            backend.batch_size = args.batch_size
     variants = {"all": ("on", "call", "off"), "on": ("on",), "call": ("call",), "off": ("off",)}[args.sharing]
     store = getattr(backend, "prefix_store", None)
     suffix = {"on": "", "call": " (within call)", "off": " (no reuse)"}

@@ -300,3 +300,29 @@ def test_prefix_store_budget_evicts_and_results_do_not_change(tiny_dir):
     # within one call a shared head is still prefilled once without a cross-call store
     off.generate(SHARED_PROMPTS, max_new_tokens=2)
     assert off.last_usage.cached_prompt_tokens > 0
+
+
+def test_scoring_rows_with_and_without_stored_prefixes_run_in_separate_forwards(tiny_dir, monkeypatch):
+    """A scoring batch mixing rows that start from a stored head (short tails) and rows
+    that have none (long tails) is split by tail length; the scores do not change."""
+    stored = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=4096)
+    plain = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=0)
+    plain.prefix_sharing = False
+    head = SHARED_PROMPTS[0]
+    stored.generate([head], max_new_tokens=2)  # the head is now stored
+    prompts = [head + " Candidate: stop. Answer:", SHARED_PROMPTS[3] + " Answer:", "Go. Answer:"]
+    continuations = [" True", " False and more words here", " True"]
+    widths = []
+    original = HFBackend._forward_rows
+
+    def counting(self, prompt_ids, *args, **kwargs):
+        widths.append(len(prompt_ids))
+        return original(self, prompt_ids, *args, **kwargs)
+
+    monkeypatch.setattr(HFBackend, "_forward_rows", counting)
+    got = stored.score(prompts, continuations)
+    assert len(widths) >= 2 and sum(widths) == len(prompts)  # more than one forward, every row once
+    assert got == pytest.approx(plain.score(prompts, continuations), abs=1e-4)
+    choices = [[" True", " False"]] * 3
+    assert sum(stored.score_choices_batch(prompts, choices), []) == pytest.approx(
+        sum(plain.score_choices_batch(prompts, choices), []), abs=1e-5)

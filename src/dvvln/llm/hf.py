@@ -74,6 +74,10 @@ def precast_linear_weights(model) -> int:
 NUCLEUS_TOP_K = 256
 """Candidates examined first for top-p sampling (the full sort is the fallback)."""
 
+TAIL_GROUP_RATIO = 2
+"""A scoring batch's rows run in one forward while the longest tail is at most this
+many times the shortest (plus MIN_SHARED_PREFIX tokens)."""
+
 MIN_SHARED_PREFIX = 16
 """Tokens two prompts must share before their common prefix is prefilled once."""
 
@@ -501,7 +505,7 @@ class HFBackend(UsageAccounting):
         return texts, finished, generated
 
     def _prefill(self, prompt_ids: list[list[int]], keep: int = 1, min_tail: Optional[Sequence[int]] = None,
-                 store_rows: bool = True):
+                 store_rows: bool = True, need_cache: bool = True):
         """KV cache, logits of the last ``keep`` positions, attention mask and next
         positions for a batch of prompts.
 
@@ -513,6 +517,9 @@ class HFBackend(UsageAccounting):
         tail (scoring needs logits there); the default is one. ``store_rows=False``
         keeps the rows themselves out of the cross-call store (scored verifier
         prompts are read once; copying their states out costs more than it saves).
+        ``need_cache=False`` (scoring: only logits are wanted) returns no cache and
+        lets rows with very different tails run in separate forwards, so a row with a
+        stored prefix is not padded to the length of one that has none.
         """
         needs = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
         store = self._call_store
@@ -531,12 +538,49 @@ class HFBackend(UsageAccounting):
             forwarded = 0
             if missing:
                 forwarded = self._forward_rows(missing, [1] * len(missing), 1, store, keep_rows=True)[4]
+            keep_rows = store_rows and store is self.prefix_store
+            if not need_cache:
+                logits, reused = self._forward_tail_groups(prompt_ids, needs, keep, store, keep_rows)
+                self._cached_in_call += reused - forwarded
+                return None, logits, None, None
             cache, logits, mask, positions, _, reused = self._forward_rows(
-                prompt_ids, needs, keep, store, keep_rows=store_rows and store is self.prefix_store)
+                prompt_ids, needs, keep, store, keep_rows=keep_rows)
             self._cached_in_call += reused - forwarded
             return cache, logits, mask, positions
         cache, logits, mask, positions, _, _ = self._forward_rows(prompt_ids, needs, keep, None, keep_rows=False)
         return cache, logits, mask, positions
+
+    def _forward_tail_groups(self, prompt_ids, needs, keep: int, store: PrefixStore, keep_rows: bool):
+        """Logits of :meth:`_forward_rows`, computed in groups of rows whose tails (the
+        tokens beyond their stored prefixes) are of similar length: one forward pads
+        every row to the longest tail, which for a verifier batch mixing rows with a
+        stored head (30 tokens left) and rows without one (300) multiplies the work."""
+        tails = []
+        for ids, need in zip(prompt_ids, needs):
+            length = store.match(ids, len(ids) - need)[0]
+            tails.append(len(ids) - (length if length >= MIN_SHARED_PREFIX else 0))
+        order = sorted(range(len(prompt_ids)), key=lambda i: tails[i])
+        groups: list[list[int]] = [[]]
+        for index in order:
+            group = groups[-1]
+            if group and tails[index] > TAIL_GROUP_RATIO * tails[group[0]] + MIN_SHARED_PREFIX:
+                groups.append([])
+            groups[-1].append(index)
+        if len(groups) == 1:
+            _, logits, _, _, _, reused = self._forward_rows(prompt_ids, needs, keep, store, keep_rows)
+            return logits, reused
+        parts, reused = [], 0
+        for group in groups:
+            _, part, _, _, _, group_reused = self._forward_rows(
+                [prompt_ids[i] for i in group], [needs[i] for i in group], keep, store, keep_rows)
+            if keep > 1 and part.shape[1] < keep:  # a group of short rows: logits stay right-aligned
+                part = torch.cat([part.new_zeros((part.shape[0], keep - part.shape[1], part.shape[2])), part], dim=1)
+            parts.append(part)
+            reused += group_reused
+        logits = torch.cat(parts, dim=0)
+        inverse = torch.empty(len(order), dtype=torch.long)
+        inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
+        return logits[inverse.to(logits.device)], reused
 
     def _forward_rows(self, prompt_ids, needs, keep: int, store: Optional[PrefixStore], keep_rows: bool):
         """One forward of a batch whose rows start from their stored prefixes.
@@ -677,7 +721,8 @@ class HFBackend(UsageAccounting):
     def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
         longest = max(len(scored) for _, scored in pairs)
         _, logits, _, _ = self._prefill([context + scored for context, scored in pairs], keep=longest + 1,
-                                        min_tail=[len(scored) + 1 for _, scored in pairs], store_rows=False)
+                                        min_tail=[len(scored) + 1 for _, scored in pairs], store_rows=False,
+                                        need_cache=False)
         values = []
         for row, (_, scored) in enumerate(pairs):
             count = len(scored)
@@ -790,5 +835,5 @@ class HFBackend(UsageAccounting):
 
     @torch.no_grad()
     def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
-        _, logits, _, _ = self._prefill(contexts, store_rows=False)
+        _, logits, _, _ = self._prefill(contexts, store_rows=False, need_cache=False)
         return list(torch.log_softmax(logits, dim=-1).cpu())
