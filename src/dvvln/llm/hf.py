@@ -2,8 +2,9 @@
 
 Why a hand-written decoding loop instead of ``model.generate``:
 
-* n samples per prompt share one prefill: the prompt's KV cache is computed once
-  and repeated n times (the verifier and the K candidates dominate the cost).
+* n samples per prompt share one prefill, and samples that have drawn the same
+  tokens so far share one decoded row (the verifier and the K candidates dominate
+  the cost).
 * every returned sample has its own random stream, seeded from (seed, sample
   index, prompt text), so a prompt's samples do not depend on which other prompts
   share its batch or on their order -- resumable evaluation gives the same texts.

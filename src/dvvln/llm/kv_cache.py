@@ -9,6 +9,9 @@ dominate a decode step. This layer writes new states into a buffer with headroom
 (doubling when full) and stores keys in the values' dtype. Attention reads exactly the
 bf16 keys it read before (autocast rounds them the same way), so logits are
 bit-identical; in fp32 nothing is cast at all.
+
+Beside it, :func:`gqa_sdpa_attention`, the other half of how these states are read:
+attention that broadcasts the key/value heads instead of copying them per query head.
 """
 
 from __future__ import annotations
