@@ -506,7 +506,7 @@ class HFBackend(UsageAccounting):
         return texts, finished, generated
 
     def _prefill(self, prompt_ids: list[list[int]], keep: int = 1, min_tail: Optional[Sequence[int]] = None,
-                 store_rows: bool = True, need_cache: bool = True):
+                 scoring: bool = False):
         """KV cache, logits of the last ``keep`` positions, attention mask and next
         positions for a batch of prompts.
 
@@ -515,12 +515,12 @@ class HFBackend(UsageAccounting):
         and every prompt then starts from the longest stored prefix it has -- from
         this call or, with a cross-call store, an earlier one -- computing only its
         tail. ``min_tail[i]`` keeps at least that many of row i's last tokens in its
-        tail (scoring needs logits there); the default is one. ``store_rows=False``
-        keeps the rows themselves out of the cross-call store (scored verifier
-        prompts are read once; copying their states out costs more than it saves).
-        ``need_cache=False`` (scoring: only logits are wanted) returns no cache and
-        lets rows with very different tails run in separate forwards, so a row with a
-        stored prefix is not padded to the length of one that has none.
+        tail (scoring needs logits there); the default is one. ``scoring=True``: only
+        logits are wanted, so no cache is returned, the rows stay out of the
+        cross-call store (scored verifier prompts are read once; copying their states
+        out costs more than it saves), and rows with very different tails run in
+        separate forwards, so a row with a stored prefix is not padded to the length
+        of one that has none.
         """
         needs = list(min_tail) if min_tail is not None else [1] * len(prompt_ids)
         store = self._call_store
@@ -539,27 +539,24 @@ class HFBackend(UsageAccounting):
             forwarded = 0
             if missing:
                 forwarded = self._forward_rows(missing, [1] * len(missing), 1, store, keep_rows=True)[4]
-            keep_rows = store_rows and store is self.prefix_store
-            if not need_cache:
-                logits, reused = self._forward_tail_groups(prompt_ids, needs, keep, store, keep_rows)
+            if scoring:
+                logits, reused = self._forward_tail_groups(prompt_ids, needs, keep, store)
                 self._cached_in_call += reused - forwarded
                 return None, logits, None, None
             cache, logits, mask, positions, _, reused = self._forward_rows(
-                prompt_ids, needs, keep, store, keep_rows=keep_rows)
+                prompt_ids, needs, keep, store, keep_rows=store is self.prefix_store)
             self._cached_in_call += reused - forwarded
             return cache, logits, mask, positions
         cache, logits, mask, positions, _, _ = self._forward_rows(prompt_ids, needs, keep, None, keep_rows=False)
         return cache, logits, mask, positions
 
-    def _forward_tail_groups(self, prompt_ids, needs, keep: int, store: PrefixStore, keep_rows: bool):
+    def _forward_tail_groups(self, prompt_ids, needs, keep: int, store: PrefixStore):
         """Logits of :meth:`_forward_rows`, computed in groups of rows whose tails (the
         tokens beyond their stored prefixes) are of similar length: one forward pads
         every row to the longest tail, which for a verifier batch mixing rows with a
         stored head (30 tokens left) and rows without one (300) multiplies the work."""
-        tails = []
-        for ids, need in zip(prompt_ids, needs):
-            length = store.match(ids, len(ids) - need)[0]
-            tails.append(len(ids) - (length if length >= MIN_SHARED_PREFIX else 0))
+        matches = self._matches(prompt_ids, needs, store)
+        tails = [len(ids) - length for ids, (length, _) in zip(prompt_ids, matches)]
         order = sorted(range(len(prompt_ids)), key=lambda i: tails[i])
         groups: list[list[int]] = [[]]
         for index in order:
@@ -568,12 +565,13 @@ class HFBackend(UsageAccounting):
                 groups.append([])
             groups[-1].append(index)
         if len(groups) == 1:
-            _, logits, _, _, _, reused = self._forward_rows(prompt_ids, needs, keep, store, keep_rows)
+            _, logits, _, _, _, reused = self._forward_rows(prompt_ids, needs, keep, store, False, matches)
             return logits, reused
         parts, reused = [], 0
         for group in groups:
             _, part, _, _, _, group_reused = self._forward_rows(
-                [prompt_ids[i] for i in group], [needs[i] for i in group], keep, store, keep_rows)
+                [prompt_ids[i] for i in group], [needs[i] for i in group], keep, store, False,
+                [matches[i] for i in group])
             if keep > 1 and part.shape[1] < keep:  # a group of short rows: logits stay right-aligned
                 part = torch.cat([part.new_zeros((part.shape[0], keep - part.shape[1], part.shape[2])), part], dim=1)
             parts.append(part)
@@ -583,18 +581,27 @@ class HFBackend(UsageAccounting):
         inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
         return logits[inverse.to(logits.device)], reused
 
-    def _forward_rows(self, prompt_ids, needs, keep: int, store: Optional[PrefixStore], keep_rows: bool):
+    @staticmethod
+    def _matches(prompt_ids, needs, store: Optional[PrefixStore]) -> list[tuple[int, Any]]:
+        """(stored prefix length, entry) per row; (0, None) below MIN_SHARED_PREFIX."""
+        matches = []
+        for ids, need in zip(prompt_ids, needs):
+            length, entry = store.match(ids, len(ids) - need) if store is not None else (0, None)
+            matches.append((length, entry) if length >= MIN_SHARED_PREFIX else (0, None))
+        return matches
+
+    def _forward_rows(self, prompt_ids, needs, keep: int, store: Optional[PrefixStore], keep_rows: bool,
+                      matches: Optional[list] = None):
         """One forward of a batch whose rows start from their stored prefixes.
 
         A row is ``[pad][stored prefix][pad][rest]``: the mask skips both pads and
         positions count only real tokens, so the model sees the same sequence as in
         one pass. ``keep_rows`` puts every row's full states into the store.
+        ``matches``: the rows' :meth:`_matches`, when the caller has them already.
         Returns (cache, logits, mask, next positions, tokens computed, tokens reused).
         """
-        matches = []
-        for ids, need in zip(prompt_ids, needs):
-            length, entry = store.match(ids, len(ids) - need) if store is not None else (0, None)
-            matches.append((length, entry) if length >= MIN_SHARED_PREFIX else (0, None))
+        if matches is None:
+            matches = self._matches(prompt_ids, needs, store)
         past_width = max(length for length, _ in matches)
         if past_width == 0:
             cache = _new_cache(self.model)
@@ -722,8 +729,7 @@ class HFBackend(UsageAccounting):
     def _score_batch(self, pairs: list[tuple[list[int], list[int]]]) -> list[float]:
         longest = max(len(scored) for _, scored in pairs)
         _, logits, _, _ = self._prefill([context + scored for context, scored in pairs], keep=longest + 1,
-                                        min_tail=[len(scored) + 1 for _, scored in pairs], store_rows=False,
-                                        need_cache=False)
+                                        min_tail=[len(scored) + 1 for _, scored in pairs], scoring=True)
         values = []
         for row, (_, scored) in enumerate(pairs):
             count = len(scored)
@@ -836,5 +842,5 @@ class HFBackend(UsageAccounting):
 
     @torch.no_grad()
     def _next_token_logprobs(self, contexts: list[list[int]]) -> list[torch.Tensor]:
-        _, logits, _, _ = self._prefill(contexts, store_rows=False, need_cache=False)
+        _, logits, _, _ = self._prefill(contexts, scoring=True)
         return list(torch.log_softmax(logits, dim=-1).cpu())

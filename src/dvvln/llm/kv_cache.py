@@ -66,9 +66,10 @@ class GrowingLayer(DynamicLayer):
         self.device = key_states.device
         self.is_initialized = True
 
-    def _allocate(self, like: torch.Tensor, rows: int, capacity: int) -> torch.Tensor:
-        heads, dim = like.shape[1], like.shape[3]
-        return like.new_empty((rows, heads, capacity, dim))
+    @staticmethod
+    def _allocate(like: torch.Tensor, capacity: int) -> torch.Tensor:
+        """An empty buffer with ``like``'s rows, heads, dim and dtype, ``capacity`` long."""
+        return like.new_empty((like.shape[0], like.shape[1], capacity, like.shape[3]))
 
     def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
         if not self.is_initialized:
@@ -77,14 +78,14 @@ class GrowingLayer(DynamicLayer):
         new = key_states.shape[-2]
         if self._key_buffer is None or self._length == 0:
             capacity = new + self.headroom
-            self._key_buffer = self._allocate(value_states, value_states.shape[0], capacity)
-            self._value_buffer = self._allocate(value_states, value_states.shape[0], capacity)
+            self._key_buffer = self._allocate(value_states, capacity)
+            self._value_buffer = self._allocate(value_states, capacity)
             self._length = 0
         elif self._length + new > self._key_buffer.shape[2]:
             capacity = max(2 * self._key_buffer.shape[2], self._length + new + self.headroom)
             for name in ("_key_buffer", "_value_buffer"):
                 old = getattr(self, name)
-                grown = self._allocate(old, old.shape[0], capacity)
+                grown = self._allocate(old, capacity)
                 grown[:, :, : self._length] = old[:, :, : self._length]
                 setattr(self, name, grown)
         end = self._length + new
