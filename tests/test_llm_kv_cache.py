@@ -96,11 +96,41 @@ def test_bf16_weight_copies_and_gqa_attention_change_no_result(tiny_dir):
     assert fast.model.get_input_embeddings().weight.dtype == torch.float32
     reference_model = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False).model
     reference_model.set_attn_implementation("sdpa")  # the constructor switched it; from_model does not
-    reference = HFBackend.from_model(reference_model, fast.tokenizer, autocast=True, prefix_cache_tokens=32768)
+    reference = HFBackend.from_model(reference_model, fast.tokenizer, autocast=True, prefix_cache_tokens=32768,
+                                     exact_scores=True)
     assert reference.bf16_weights == 0 and not reference.gqa_attention
+    assert fast.info()["exact_scoring_head"] and reference.info()["exact_scoring_head"]
     assert reference_model.config._attn_implementation == "sdpa"
     assert fast.info()["parameters"] == reference.info()["parameters"]
     assert _run(fast) == _run(reference)
+
+
+def test_scores_under_autocast_use_fp32_logits_and_decoding_keeps_the_bf16_head(tiny_dir):
+    """bf16 logits quantise probabilities (verifier scores tie); scoring calls compute
+    the head in fp32 on the fp32 weights, generation is untouched."""
+    fast = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=True)
+    plain_model = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False).model
+    plain_model.set_attn_implementation("sdpa")
+    bf16_logits = HFBackend.from_model(plain_model, fast.tokenizer, autocast=True, prefix_cache_tokens=32768)
+    assert not bf16_logits.info()["exact_scoring_head"]
+    prompt, continuation = PROMPTS[0], " the stairs"
+    context, scored = fast._split_pair(prompt, continuation)
+    ids = torch.tensor([context + scored])
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            hidden = plain_model.model(input_ids=ids).last_hidden_state
+        logits = torch.nn.functional.linear(hidden.float(), plain_model.get_input_embeddings().weight.float())
+    logprobs = torch.log_softmax(logits[0, len(context) - 1 : -1], dim=-1)
+    expected = float(logprobs.gather(1, torch.tensor(scored).view(-1, 1)).sum())
+    exact = fast.score([prompt], [continuation])[0]
+    rounded = bf16_logits.score([prompt], [continuation])[0]
+    assert exact == pytest.approx(expected, abs=1e-4)
+    assert abs(rounded - expected) > abs(exact - expected)
+    assert fast.score_choices(prompt, [" True", " False"]) != bf16_logits.score_choices(prompt, [" True", " False"])
+    assert not fast._exact_head.exact  # switched off again after the call
+    for backend in (fast, bf16_logits):
+        backend.clear_prefix_cache()
+    assert fast.generate(PROMPTS, max_new_tokens=20) == bf16_logits.generate(PROMPTS, max_new_tokens=20)
 
 
 def test_samples_that_agree_share_a_decoded_row(tiny_dir):

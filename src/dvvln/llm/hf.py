@@ -72,6 +72,59 @@ def precast_linear_weights(model) -> int:
     return count
 
 
+class ExactScoringHead(torch.nn.Module):
+    """The output head of a model run under bf16 autocast, with an fp32 path for scoring.
+
+    Under autocast the head's logits come out in bf16, whose step at logit magnitudes
+    of 16-32 is 0.125: a True/False probability moves in steps of about 0.03, so the
+    expected-value verifiers of most candidates tie exactly (measured on the shipped
+    adapters: 4-6 distinct p(True) values over 200 verifier prompts, 56-58% of the
+    correct-vs-wrong pairs tied; fp32 logits give 200 distinct values). With ``exact``
+    set, the head runs in fp32 on the fp32 weights; otherwise (decoding) it is the bf16
+    head it wraps. Scoring keeps few positions, so the fp32 head costs little there."""
+
+    def __init__(self, head: torch.nn.Linear, weight: torch.Tensor, bias: Optional[torch.Tensor]):
+        super().__init__()
+        self.head = head
+        # plain attributes, not parameters: the fp32 weight is often the input
+        # embedding itself (a tied head), and must not be counted or cast twice
+        self.fp32_weight = weight
+        self.fp32_bias = bias
+        self.exact = False
+
+    @property
+    def weight(self) -> torch.Tensor:  # code that inspects the head sees the one decoding uses
+        return self.head.weight
+
+    @property
+    def bias(self) -> Optional[torch.Tensor]:
+        return self.head.bias
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
+        if not self.exact:
+            return self.head(hidden)
+        with torch.autocast(device_type=hidden.device.type, enabled=False):
+            return torch.nn.functional.linear(hidden.float(), self.fp32_weight, self.fp32_bias)
+
+
+def install_exact_scoring_head(model) -> Optional[ExactScoringHead]:
+    """Wrap a float32 model's linear output head in :class:`ExactScoringHead` (before
+    :func:`precast_linear_weights` casts the head); None where there is no such head."""
+    head = model.get_output_embeddings() if hasattr(model, "get_output_embeddings") else None
+    if not isinstance(head, torch.nn.Linear) or head.weight.dtype != torch.float32:
+        return None
+    embeddings = model.get_input_embeddings() if hasattr(model, "get_input_embeddings") else None
+    tied = head.weight is getattr(embeddings, "weight", None)
+    weight = head.weight.detach() if tied else head.weight.detach().clone()
+    bias = head.bias.detach().clone() if head.bias is not None else None
+    wrapper = ExactScoringHead(head, weight, bias)
+    model.set_output_embeddings(wrapper)
+    if model.get_output_embeddings() is not wrapper:
+        model.set_output_embeddings(head)
+        return None
+    return wrapper
+
+
 NUCLEUS_TOP_K = 256
 """Candidates examined first for top-p sampling (the full sort is the fallback)."""
 
@@ -176,6 +229,7 @@ class HFBackend(UsageAccounting):
             self.source = str((self.adapter_config or {}).get("base_model", "embedded"))
         self._setup(loaded, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens)
         if self.autocast:
+            self._exact_head = install_exact_scoring_head(self.model)
             self.bf16_weights = precast_linear_weights(self.model)
         self.gqa_attention = use_gqa_attention(self.model)
 
@@ -189,15 +243,21 @@ class HFBackend(UsageAccounting):
         max_batch_tokens: int = 32768,
         name: str = "hf:in-memory",
         prefix_cache_tokens: int = 0,
+        exact_scores: bool = False,
     ) -> "HFBackend":
         """Wrap a model already in memory (e.g. mid-training evaluation). No
-        cross-call prefix store by default: the weights may change between calls."""
+        cross-call prefix store by default: the weights may change between calls.
+        ``exact_scores`` (under autocast) wraps the model's output head in an
+        :class:`ExactScoringHead`, which changes the model object; off by default, as a
+        model being trained keeps its own modules."""
         backend = cls.__new__(cls)
         backend.source = name
         backend.adapter = None
         backend.adapter_config = None
         prepare_tokenizer(tokenizer)
         backend._setup(model, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens)
+        if exact_scores and backend.autocast:
+            backend._exact_head = install_exact_scoring_head(model)
         return backend
 
     def _setup(self, model, tokenizer, batch_size, autocast, max_batch_tokens, name, prefix_cache_tokens) -> None:
@@ -246,6 +306,7 @@ class HFBackend(UsageAccounting):
         self.decoded_rows = 0
         self.bf16_weights = 0  # projection weights cast to bf16 once (precast_linear_weights)
         self.gqa_attention = False  # masked forwards broadcast the KV heads (kv_cache.gqa_sdpa_attention)
+        self._exact_head: Optional[ExactScoringHead] = None  # fp32 logits for scoring under autocast
 
     # ------------------------------------------------------------------ helpers
 
@@ -281,6 +342,7 @@ class HFBackend(UsageAccounting):
             "autocast_bf16": self.autocast,
             "bf16_weights": self.bf16_weights,
             "gqa_attention": self.gqa_attention,
+            "exact_scoring_head": self._exact_head is not None,
             "device": str(self.device),
             "threads": torch.get_num_threads(),
             "vocab_size": len(self.tokenizer),
@@ -304,6 +366,19 @@ class HFBackend(UsageAccounting):
         if self.autocast:
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    @contextlib.contextmanager
+    def _scoring_precision(self):
+        """:meth:`_precision`, with fp32 output logits where the head allows it."""
+        head = self._exact_head
+        if head is not None:
+            head.exact = True
+        try:
+            with self._precision():
+                yield
+        finally:
+            if head is not None:
+                head.exact = False
 
     def _forward(self, input_ids, attention_mask, position_ids, cache, logits_to_keep: int):
         kwargs = {
@@ -712,7 +787,7 @@ class HFBackend(UsageAccounting):
                 )
         lengths = [len(pairs[i][0]) + len(pairs[i][1]) for i in work]
         order = self._sharing_order([pairs[i][0] + pairs[i][1] for i in work])
-        with self._call_scope(), self._precision():
+        with self._call_scope(), self._scoring_precision():
             for chunk in self._chunks(lengths, 1, order):
                 members = [work[k] for k in chunk]
                 values = self._score_batch([pairs[i] for i in members])
@@ -769,7 +844,7 @@ class HFBackend(UsageAccounting):
             usage = TokenUsage(calls=1, prompts=len(fast))
             contexts = [context for _, context, _ in fast]
             chunks = self._chunks([len(context) for context in contexts], 1, self._sharing_order(contexts))
-            with self._call_scope(), self._precision():
+            with self._call_scope(), self._scoring_precision():
                 for chunk in chunks:
                     batch = [fast[k] for k in chunk]
                     log_rows = self._next_token_logprobs([context for _, context, _ in batch])
@@ -808,7 +883,8 @@ class HFBackend(UsageAccounting):
         for chunk in self._chunks([len(encoded[i][0]) for i in work], 1):
             members = [work[k] for k in chunk]
             rows = [encoded[i][0] for i in members]
-            values = self._all_logprobs(rows)
+            with self._scoring_precision():
+                values = self._all_logprobs(rows)
             for index, ids, row_values in zip(members, rows, values):
                 offsets = encoded[index][1]
                 pieces = []
