@@ -2,7 +2,12 @@
 history), beside chance and the go-forward rule with an oracle stop; with
 ``--verifiers``, also how well its verifiers do on the labelled TFV and MEV records:
 TFV accuracy of p(True) > 0.5 (balanced over the True and False records) and MEV
-exact recovery of the masked entity under the expert's action.
+exact recovery of the masked entity under the expert's action. Selection only needs
+the verifiers to rank, so it also reports how often they rank the expert's option
+first: TFV, the share of (correct, wrong) candidate pairs of a step where the correct
+one has the higher p(True) (ties count half; 0.5 is no signal); MEV, how often the
+expert's option gives the masked entity the highest probability among all of the
+step's options, beside chance (the mean of 1 / options).
 
     python benchmarks/step_accuracy.py --labels runs/labels3/r2r_val_seen.jsonl --adapter r2r --limit 300 --verifiers
 """
@@ -17,7 +22,7 @@ from dvvln.agent.prompts import normalize_entity
 from dvvln.eval.setup import make_backend
 from dvvln.llm.choices import score_choices
 from dvvln.train.data import read_records
-from dvvln.train.evaluate import step_accuracy
+from dvvln.train.evaluate import mev_option_ranking, step_accuracy, tfv_pair_ranking
 
 
 def main() -> None:
@@ -43,12 +48,14 @@ def main() -> None:
         report["tfv_balanced_accuracy"] = 0.5 * (sum(p > 0.5 for p in by_label[True]) / max(1, len(by_label[True]))
                                                  + sum(p <= 0.5 for p in by_label[False]) / max(1, len(by_label[False])))
         report["tfv_mean_p_true"] = {str(k): sum(v) / max(1, len(v)) for k, v in by_label.items()}
+        report.update(tfv_pair_ranking(tfv, p_true))
         mev = read_records(args.labels, tasks=("mev",), limit=args.limit)
         answers = backend.generate([r["prompt"] for r in mev], max_new_tokens=8, stop=("\n",))
         exact = [normalize_entity(parse_entity_answer(a[0])) == normalize_entity(r["masked_entity"])
                  for r, a in zip(mev, answers)]
         report["mev_records"] = len(mev)
         report["mev_exact_recovery"] = sum(exact) / max(1, len(exact))
+        report.update(mev_option_ranking(backend, mev))
     print(json.dumps(report, indent=1))
 
 

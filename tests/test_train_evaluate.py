@@ -10,7 +10,7 @@ import torch
 from dvvln.agent import prompts
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama
-from dvvln.train.evaluate import forward_rule, parse_action, step_accuracy
+from dvvln.train.evaluate import forward_rule, mev_option_ranking, parse_action, step_accuracy, tfv_pair_ranking
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import TrainConfig, train
 
@@ -51,3 +51,45 @@ def test_bias_tuning_teaches_a_tiny_model_the_action_format(tmp_path: Path):
     base, tokenizer = load_causal_lm(str(model_dir))
     before = step_accuracy(HFBackend.from_model(base, tokenizer), records)
     assert before["accuracy"] < 0.5
+
+
+def test_tfv_pair_ranking_counts_ordered_pairs_per_step_and_ties_as_half():
+    records = [
+        {"episode_id": "1", "step": 0, "label": True}, {"episode_id": "1", "step": 0, "label": False},
+        {"episode_id": "1", "step": 0, "label": False},
+        {"episode_id": "1", "step": 1, "label": True}, {"episode_id": "1", "step": 1, "label": False},
+        {"episode_id": "2", "step": 0, "label": False},  # no correct record at this step: no pair
+    ]
+    p_true = [0.6, 0.5, 0.7, 0.4, 0.4, 0.9]
+    report = tfv_pair_ranking(records, p_true)
+    assert report["tfv_pairs"] == 3
+    assert report["tfv_pair_ranking"] == pytest.approx((1 + 0 + 0.5) / 3)
+    assert report["tfv_pair_ties"] == pytest.approx(1 / 3)
+
+
+class _PrefersOption:
+    """Scores a continuation by which option the MEV prompt's action line names."""
+
+    def __init__(self, preferred: str):
+        self.preferred = preferred
+        self.calls: list[tuple[str, str]] = []
+
+    def score(self, prompts_, continuations):
+        self.calls += list(zip(prompts_, continuations))
+        return [0.0 if f"\nAction taken: {self.preferred}." in p else -1.0 for p in prompts_]
+
+
+def test_mev_option_ranking_rescores_every_option_of_the_step():
+    options = prompts.letter_options(["stop", "go forward to <a sofa, a lamp>", "turn left to <a door>"])
+    masked = prompts.mask_entity("Walk past the sofa and stop at the door.", "door")
+    record = {"prompt": prompts.build_mev_prompt(masked, options, ["Step 1. go forward to <a hall>"], options[2]),
+              "gt_letter": "C", "n_options": 3, "masked_entity": "door"}
+    broken = dict(record, n_options=4)
+    backend = _PrefersOption("C")
+    report = mev_option_ranking(backend, [record, broken])
+    assert report["mev_ranked_steps"] == 1 and report["mev_skipped"] == 1
+    assert report["mev_expert_option_top1"] == 1.0
+    assert report["mev_top1_chance"] == pytest.approx(1 / 3)
+    built = {prompts.build_mev_prompt(masked, options, ["Step 1. go forward to <a hall>"], option) for option in options}
+    assert {p for p, _ in backend.calls} == built and {c for _, c in backend.calls} == {" door"}
+    assert mev_option_ranking(_PrefersOption("B"), [record])["mev_expert_option_top1"] == 0.0

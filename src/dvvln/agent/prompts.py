@@ -55,6 +55,9 @@ MEV_TASK_LINE = (
 
 MASK_TOKEN = "[MASK]"
 
+MEV_ACTION_PREFIX = "Action taken: "
+"""Starts the line of an MEV prompt that names the candidate action."""
+
 IN_CONTEXT_EXAMPLE = (
     "Input: Instruction: Walk past the sofa and stop at the bathroom door. "
     "Observation: [A. stop, B. go forward to <a sofa>, C. turn right to <a bathroom door>] "
@@ -247,7 +250,7 @@ def build_mev_prompt(
         [
             MEV_TASK_LINE,
             format_input(masked_instruction, observation_options, history),
-            f"Action taken: {' '.join(candidate_action.split())}",
+            f"{MEV_ACTION_PREFIX}{' '.join(candidate_action.split())}",
             "Masked entity:",
         ]
     )

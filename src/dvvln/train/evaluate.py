@@ -10,8 +10,10 @@ at the last step" (it knows when to stop, so it is an optimistic bar).
 from __future__ import annotations
 
 import re
+from collections import defaultdict
 from typing import Optional, Sequence
 
+from dvvln.agent.prompts import MEV_ACTION_PREFIX
 from dvvln.llm.base import LLMBackend
 
 _ACTION = re.compile(r"Action:\s*([A-Z]{1,2})\b")
@@ -77,3 +79,61 @@ def step_accuracy(
         "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
                      for r, t in list(zip(usable, outputs))[:5]],
     }
+
+
+_OBSERVATION = re.compile(r"Observation: \[(.*)\] History:", re.DOTALL)
+_OPTION_START = re.compile(r", (?=[A-Z]{1,2}\. )")
+
+
+def tfv_pair_ranking(records: Sequence[dict], p_true: Sequence[float]) -> dict:
+    """How well p(True) ranks candidates, which is all a selector uses: the share of
+    (correct, wrong) TFV record pairs of one step where the correct candidate has the
+    higher p(True), ties counting half (0.5: no signal)."""
+    steps: dict = defaultdict(lambda: {True: [], False: []})
+    for record, p in zip(records, p_true):
+        steps[(record["episode_id"], record["step"])][bool(record["label"])].append(p)
+    wins = ties = pairs = 0
+    for step in steps.values():
+        for right in step[True]:
+            for wrong in step[False]:
+                pairs += 1
+                wins += right > wrong
+                ties += right == wrong
+    return {"tfv_pairs": pairs, "tfv_pair_ranking": (wins + 0.5 * ties) / max(1, pairs),
+            "tfv_pair_ties": ties / max(1, pairs)}
+
+
+def mev_option_ranking(backend: LLMBackend, records: Sequence[dict]) -> dict:
+    """How often the expert's option makes the masked entity most likely: each MEV
+    record's prompt is scored once per option of its step (its action line swapped),
+    beside chance (the mean of 1 / options). A record whose prompt does not list
+    ``n_options`` options is skipped and counted. A tie for the top is a miss."""
+    prompts: list[str] = []
+    entities: list[str] = []
+    steps: list[tuple[str, list[tuple[str, int]]]] = []
+    skipped = 0
+    action_line = "\n" + MEV_ACTION_PREFIX
+    for record in records:
+        prompt = record["prompt"]
+        found = _OBSERVATION.search(prompt)
+        options = _OPTION_START.split(found.group(1)) if found else []
+        if action_line not in prompt or not options or len(options) != record.get("n_options", len(options)):
+            skipped += 1
+            continue
+        head, action = prompt.rsplit(action_line, 1)
+        rest = action.split("\n", 1)[1] if "\n" in action else ""
+        rows = []
+        for option in options:
+            rows.append((option.split(".", 1)[0], len(prompts)))
+            prompts.append(f"{head}{action_line}{option}\n{rest}")
+            entities.append(" " + record["masked_entity"])
+        steps.append((record["gt_letter"], rows))
+    logps = backend.score(prompts, entities) if prompts else []
+    top = 0
+    for expert, rows in steps:
+        scores = {letter: logps[index] for letter, index in rows}
+        best = max(scores.values())
+        top += [letter for letter, value in scores.items() if value == best] == [expert]
+    return {"mev_ranked_steps": len(steps), "mev_skipped": skipped,
+            "mev_expert_option_top1": top / max(1, len(steps)),
+            "mev_top1_chance": sum(1 / len(rows) for _, rows in steps) / max(1, len(steps))}
