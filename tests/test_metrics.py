@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dvvln.env.graph import GraphStore
-from dvvln.env.metrics import aggregate, bootstrap_interval, cls, dtw, ndtw, score_episode
+from dvvln.env.metrics import EpisodeScore, aggregate, bootstrap_interval, cls, dtw, ndtw, paired_differences, score_episode
 
 REF = ["A", "B", "C", "D"]
 
@@ -84,3 +84,22 @@ def test_bootstrap_interval_covers_mean():
     low, high = bootstrap_interval(values, samples=2000, seed=1)
     assert low < values.mean() < high
     assert high - low == pytest.approx(2 * 1.96 / math.sqrt(400), rel=0.25)
+
+
+def _score(episode_id: str, success: float, error: float) -> EpisodeScore:
+    return EpisodeScore(episode_id, TL=10.0, NE=error, SR=success, OSR=success, SPL=success, nDTW=0.5, SDTW=0.0,
+                        CLS=0.5, steps=4)
+
+
+def test_paired_differences_use_common_episodes_and_resample_them_together():
+    ours = [_score(str(i), float(i % 2), 2.0) for i in range(40)] + [_score("only-ours", 1.0, 0.0)]
+    theirs = [_score(str(i), 0.0, 3.0) for i in range(40)]
+    result = paired_differences(ours, theirs, samples=500, seed=1)
+    assert result["episodes"] == 40
+    mean, low, high = result["SR"]
+    assert mean == pytest.approx(50.0)  # points
+    assert low < 50.0 < high and high - low < 40.0
+    assert result["NE"] == [-1.0, -1.0, -1.0]  # a constant difference has no spread
+    assert paired_differences(theirs, theirs)["SR"] == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="no episode in common"):
+        paired_differences(ours[:2], [_score("x", 1.0, 0.0)])

@@ -86,6 +86,28 @@ def test_oracle_through_cli_scores_100(real_data, tmp_path):
     assert metrics["SR"] == 100.0 and metrics["SPL"] == 100.0 and metrics["NE"] == 0.0
 
 
+def test_score_against_a_second_submission_gives_paired_differences(real_data, tmp_path):
+    runner = CliRunner()
+    for agent in ("oracle", "random"):
+        result = runner.invoke(app, ["baseline", "--agent", agent, "--data", str(real_data), "--split", "val_seen",
+                                     "--limit", "60", "--out", str(tmp_path / f"{agent}.json"), "--no-score"])
+        assert result.exit_code == 0, result.output
+    common = ["score", "--connectivity", str(layout.connectivity_dir(real_data)),
+              "--annotations", str(real_data / "R2R" / "R2R_val_seen.json"), "--partial", "--json"]
+    random_metrics = json.loads(runner.invoke(app, [*common, "--preds", str(tmp_path / "random.json")]).stdout)
+    result = runner.invoke(app, [*common, "--preds", str(tmp_path / "oracle.json"),
+                                 "--against", str(tmp_path / "random.json")])
+    assert result.exit_code == 0, result.output
+    differences = json.loads(result.stdout)["minus_against"]
+    assert differences["episodes"] == 60
+    assert differences["SR"][0] == pytest.approx(100.0 - random_metrics["SR"])
+    assert differences["SR"][1] <= differences["SR"][0] <= differences["SR"][2]
+    assert differences["NE"][0] == pytest.approx(-random_metrics["NE"], abs=1e-3)
+    table = runner.invoke(app, [*common[:-1], "--preds", str(tmp_path / "oracle.json"),
+                                "--against", str(tmp_path / "random.json")])
+    assert table.exit_code == 0 and "95% paired CI" in table.stdout
+
+
 def test_reverie_oracle_object_success(real_data, tmp_path):
     out = tmp_path / "reverie.json"
     result = CliRunner().invoke(app, ["baseline", "--agent", "oracle", "--data", str(real_data), "--dataset", "reverie",

@@ -14,6 +14,7 @@ from dvvln.env.agents import make_agent, run_agent
 from dvvln.env.datasets import load_annotations, load_episodes
 from dvvln.env.errors import DataFormatError, SubmissionError
 from dvvln.env.graph import GraphStore
+from dvvln.env.metrics import paired_differences
 from dvvln.env.nav_env import NavEnv
 from dvvln.env.objects import BBoxIndex
 from dvvln.env.observations import NavGPTObjects, ObservationBuilder, caption_source
@@ -44,6 +45,9 @@ def score(
     per_episode: Optional[Path] = typer.Option(None, "--per-episode", help="Also write per-episode scores (JSON lines)."),
     bootstrap: int = typer.Option(1000, "--bootstrap", help="Bootstrap resamples for the 95% intervals (0 = none)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+    against: Optional[Path] = typer.Option(
+        None, "--against", help="A second submission: also give this one's metrics minus that one's on the episodes "
+        "both have, with 95% paired bootstrap intervals (episodes resampled together)."),
 ) -> None:
     """Score a submission: TL NE SR OSR SPL nDTW SDTW CLS with 95% bootstrap intervals."""
     try:
@@ -55,6 +59,10 @@ def score(
             bbox_index = BBoxIndex(bbox_dir)
         predictions = read_submission(preds)
         scores, metrics = score_predictions(predictions, episodes, graphs, bbox_index, partial=partial, bootstrap=bootstrap)
+        if against is not None:
+            other, _ = score_predictions(read_submission(against), episodes, graphs, bbox_index, partial=True, bootstrap=0)
+            metrics["minus_against"] = paired_differences(scores, other, samples=max(bootstrap, 1))
+            metrics["against"] = str(against)
     except (SubmissionError, DataFormatError, FileNotFoundError, KeyError, ValueError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
@@ -66,6 +74,22 @@ def score(
         typer.echo(json.dumps(metrics))
     else:
         _print_metrics(metrics)
+        if "minus_against" in metrics:
+            _print_differences(metrics["minus_against"], preds, against)
+
+
+def _print_differences(differences: dict, preds: Path, against: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"minus --against {against.name} ({differences['episodes']} common episodes)")
+    table.add_column("metric")
+    table.add_column("difference", justify="right")
+    table.add_column("95% paired CI", justify="right")
+    for key in ("TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS"):
+        mean, low, high = differences[key]
+        table.add_row(key, f"{mean:+.2f}", f"[{low:+.2f}, {high:+.2f}]")
+    Console().print(table)
 
 
 def _default_bbox(annotations: Path) -> Path:

@@ -142,3 +142,21 @@ def aggregate(scores: Sequence[EpisodeScore], bootstrap: int = 1000, seed: int =
     if intervals:
         result["CI"] = intervals
     return result
+
+
+def paired_differences(scores: Sequence[EpisodeScore], other: Sequence[EpisodeScore], samples: int = 1000,
+                       seed: int = 0) -> dict:
+    """Per metric, mean of (this - other) over the episodes both submissions have, in
+    the units of the metric table, with a 95% bootstrap interval of the paired
+    differences: two agents on one split share most of their variance."""
+    theirs = {s.episode_id: s for s in other}
+    common = [s for s in scores if s.episode_id in theirs]
+    if not common:
+        raise ValueError("the two sets of scores have no episode in common")
+    out: dict = {"episodes": len(common)}
+    for key in METRIC_KEYS:
+        factor = 100.0 if key in RATE_KEYS else 1.0
+        diff = np.array([getattr(s, key) - getattr(theirs[s.episode_id], key) for s in common]) * factor
+        low, high = bootstrap_interval(diff, samples=samples, seed=seed)
+        out[key] = [round(float(diff.mean()), 4), round(low, 4), round(high, 4)]
+    return out
