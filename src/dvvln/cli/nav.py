@@ -75,10 +75,10 @@ def score(
     else:
         _print_metrics(metrics)
         if "minus_against" in metrics:
-            _print_differences(metrics["minus_against"], preds, against)
+            _print_differences(metrics["minus_against"], against)
 
 
-def _print_differences(differences: dict, preds: Path, against: Path) -> None:
+def _print_differences(differences: dict, against: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
