@@ -95,3 +95,10 @@ def test_tfv_prompt_style_tells_the_layouts_apart():
                "Candidate: Prediction: sofa. View match: B supports the prediction. Action: B.\n"
                "Is the candidate the correct next step? Answer:")
     assert prompts.tfv_prompt_style(earlier) == "task-line"
+
+
+def test_prompt_observation_options_inverts_format_observation_for_the_query():
+    options = prompts.letter_options(["stop", "go forward to <a sofa, a lamp>", "turn left to <a door, B. a sign>"])
+    prompt = prompts.build_navigation_prompt("Walk past the sofa.", options, [], in_context_example=True)
+    assert prompts.prompt_observation_options(prompt) == options  # the query's, not the example's
+    assert prompts.prompt_observation_options("no observation here") == []

@@ -91,6 +91,18 @@ def format_observation(observation_options: Sequence[str]) -> str:
     return "[" + ", ".join(observation_options) + "]"
 
 
+_QUERY_OBSERVATION = re.compile(r"Observation: \[(.*?)\] History:", re.DOTALL)
+_OPTION_BOUNDARY = re.compile(r", (?=[A-Z]{1,2}\. (?:stop\b|go |turn ))")
+
+
+def prompt_observation_options(prompt: str) -> list[str]:
+    """The lettered options of a prompt's last observation (the query's, after any
+    in-context example): the inverse of :func:`format_observation` for code that has
+    only prompt text, e.g. label records. Empty when the prompt has no observation."""
+    found = _QUERY_OBSERVATION.findall(prompt)
+    return _OPTION_BOUNDARY.split(found[-1]) if found else []
+
+
 def format_history(history: Sequence[str]) -> str:
     """``Step 1. go forward to <...>. Step 2. ...``; ``none`` before the first move."""
     if not history:

@@ -31,6 +31,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
+from dvvln.agent.prompts import MEV_ACTION_PREFIX, prompt_observation_options
 from dvvln.llm.base import LLMBackend, TokenUsage
 
 __all__ = [
@@ -202,9 +203,7 @@ class CrashingBackend(_Wrapper):
         return self.inner.score(prompts, continuations)
 
 
-_OBSERVATION = re.compile(r"Observation: \[(.*?)\] History:", re.S)
-_LETTER = re.compile(r"(?:^|, )([A-Z]{1,2})\. (?=stop\b|go |turn )")
-_ACTION_TAKEN = re.compile(r"Action taken: (.*)")
+_ACTION_TAKEN = re.compile(re.escape(MEV_ACTION_PREFIX) + r"(.*)")
 _WORD = re.compile(r"[a-z]+")
 
 
@@ -214,10 +213,7 @@ def _digest(text: str) -> int:
 
 def prompt_letters(prompt: str) -> list[str]:
     """Option letters of the last observation in a prompt (the query, not the example)."""
-    matches = _OBSERVATION.findall(prompt)
-    if not matches:
-        return []
-    return _LETTER.findall(matches[-1])
+    return [option.split(".", 1)[0] for option in prompt_observation_options(prompt)]
 
 
 class DigestAnswers(_Wrapper):

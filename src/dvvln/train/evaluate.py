@@ -13,7 +13,7 @@ import re
 from collections import defaultdict
 from typing import Optional, Sequence
 
-from dvvln.agent.prompts import MEV_ACTION_PREFIX
+from dvvln.agent.prompts import MEV_ACTION_PREFIX, prompt_observation_options
 from dvvln.llm.base import LLMBackend
 
 _ACTION = re.compile(r"Action:\s*([A-Z]{1,2})\b")
@@ -81,10 +81,6 @@ def step_accuracy(
     }
 
 
-_OBSERVATION = re.compile(r"Observation: \[(.*)\] History:", re.DOTALL)
-_OPTION_START = re.compile(r", (?=[A-Z]{1,2}\. )")
-
-
 def tfv_pair_ranking(records: Sequence[dict], p_true: Sequence[float]) -> dict:
     """How well p(True) ranks candidates, which is all a selector uses: the share of
     (correct, wrong) TFV record pairs of one step where the correct candidate has the
@@ -115,8 +111,7 @@ def mev_option_ranking(backend: LLMBackend, records: Sequence[dict]) -> dict:
     action_line = "\n" + MEV_ACTION_PREFIX
     for record in records:
         prompt = record["prompt"]
-        found = _OBSERVATION.search(prompt)
-        options = _OPTION_START.split(found.group(1)) if found else []
+        options = prompt_observation_options(prompt)
         if action_line not in prompt or not options or len(options) != record.get("n_options", len(options)):
             skipped += 1
             continue
