@@ -99,3 +99,32 @@ def test_ablation_table_and_report(line_world, tmp_path):
 def test_report_command_errors_clearly(tmp_path):
     result = CliRunner().invoke(app, ["report", str(tmp_path)])
     assert result.exit_code == 2 and "no run" in result.output
+
+
+def test_sweep_over_the_temperature_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
+    from dvvln.eval.experiments import sweep
+    from dvvln.llm.hf import HFBackend
+
+    settings = EvalSettings(split="val_seen", K=4, P=1, R=1, limit=1, max_new_tokens=8, seed=2)
+    data = load_eval_data(line_world, settings)
+    backend = HFBackend(tiny_model, device="cpu", dtype="fp32", autocast=False)
+    result = sweep(backend, data, settings, tmp_path / "sw", ks=[], ps=[], temperatures=[0.05, 3.0], selector="vote")
+    assert result["K"] == [] and result["P"] == []
+    assert [p["temperature"] for p in result["temperature"]] == [0.05, 3.0]
+    distinct = {}
+    for temperature in (0.05, 3.0):
+        run = tmp_path / "sw" / f"T{temperature}"
+        assert json.loads((run / "metrics.json").read_text())["config"]["temperature"] == temperature
+        steps = [st for r in _records(run) for st in r["steps"]]
+        distinct[temperature] = sum(len(set(st["samples"])) for st in steps) / len(steps)
+    # a near-zero temperature makes the K samples (almost) one text; a hot one spreads them
+    assert distinct[0.05] < distinct[3.0]
+    assert (tmp_path / "sw" / "sweep_temperature.png").is_file()
+    assert not (tmp_path / "sw" / "sweep_K.png").exists()
+    assert json.loads((tmp_path / "sw" / "sweep.json").read_text())["temperature"][1]["decisions"] >= 1
+
+
+def test_sweep_command_rejects_a_malformed_axis(line_world, tmp_path):
+    result = CliRunner().invoke(app, ["sweep", "--data", str(line_world), "--out", str(tmp_path / "s"),
+                                      "--temperatures", "0.4,hot"])
+    assert result.exit_code == 2 and "--temperatures" in result.output

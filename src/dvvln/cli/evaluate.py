@@ -146,23 +146,35 @@ def sweep_command(
     captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt,
     threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     selector: str = typer.Option("dual", "--selector", help="Selector whose sensitivity is swept."),
-    ks: str = typer.Option("1,2,4,6,8", "--Ks", help="K values (at P=4)."),
-    ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4)."),
+    ks: str = typer.Option("1,2,4,6,8", "--Ks", help="K values (at P=4); empty skips the axis."),
+    ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4); empty skips the axis."),
+    temperatures: str = typer.Option("", "--temperatures",
+                                     help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
 ) -> None:
-    """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots."""
+    """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
 
+    axes = {"K": _number_list(ks, int, "--Ks"), "P": _number_list(ps, int, "--Ps"),
+            "temperature": _number_list(temperatures, float, "--temperatures")}
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads)
-    result = sweep(llm, eval_data, settings, out, ks=[int(k) for k in ks.split(",")], ps=[int(p) for p in ps.split(",")],
+    result = sweep(llm, eval_data, settings, out, ks=axes["K"], ps=axes["P"], temperatures=axes["temperature"],
                    selector=selector, progress=lambda name, m: typer.echo(f"{name}: SR {m['SR']:.1f} SPL {m['SPL']:.1f}"))
-    for axis in ("K", "P"):
+    for axis in (a for a, values in axes.items() if values):
         typer.echo(f"{axis}: " + ", ".join(f"{p[axis]}->{p['SR']:.1f}" for p in result[axis]))
-    typer.echo(f"wrote {out / 'sweep.json'}, {out / 'sweep_K.png'}, {out / 'sweep_P.png'}")
+    typer.echo(f"wrote {out / 'sweep.json'} and " + ", ".join(str(out / f"sweep_{a}.png") for a, v in axes.items() if v))
+
+
+def _number_list(text: str, kind, option: str) -> list:
+    """A comma-separated option ("" is an empty list), with an error that names the option."""
+    try:
+        return [kind(part) for part in text.split(",") if part.strip()]
+    except ValueError as error:
+        raise typer.BadParameter(f"{option}: {text!r} is not a comma-separated list of numbers") from error
 
 
 def report_command(

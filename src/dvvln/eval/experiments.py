@@ -16,6 +16,9 @@ PAPER_ABLATION = ("greedy", "vote", "tfv", "mev", "dual")
 EXTRA_MODES = ("dual-ev", "dual-adaptive")
 SWEEP_K = (1, 2, 4, 6, 8)
 SWEEP_P = (1, 2, 4, 6)
+# the sweep's axes: the setting each varies, its run-folder prefix and its plot label
+SWEEP_AXES = {"K": ("K", "K", "candidates K"), "P": ("P", "P", "verification samples P"),
+              "temperature": ("temperature", "T", "candidate sampling temperature")}
 TABLE_KEYS = ("SR", "SPL", "NE", "OSR", "nDTW")
 
 
@@ -132,22 +135,27 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
 
 def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path,
           ks: Sequence[int] = SWEEP_K, ps: Sequence[int] = SWEEP_P, selector: str = "dual", extractor=None,
-          progress: Optional[Callable[[str, dict], None]] = None) -> dict:
-    """K in ks at the operating P, then P in ps at the operating K (paper, sensitivity)."""
+          progress: Optional[Callable[[str, dict], None]] = None, temperatures: Sequence[float] = ()) -> dict:
+    """K in ks at the operating P, then P in ps at the operating K (paper, sensitivity), then,
+    when asked, the candidate temperature at the operating K and P: the paper states no
+    temperature, so ours (0.7) is a choice a user may want to check. An empty axis is skipped."""
     out_dir = Path(out_dir)
-    result = {"selector": selector, "settings": settings.as_dict(), "K": [], "P": []}
-    for axis, values in (("K", ks), ("P", ps)):
+    result = {"selector": selector, "settings": settings.as_dict(), "K": [], "P": [], "temperature": []}
+    for axis, values in (("K", ks), ("P", ps), ("temperature", temperatures)):
+        attribute, prefix, _ = SWEEP_AXES[axis]
         for value in values:
             run_settings = copy.deepcopy(settings)
             run_settings.selector = selector
-            setattr(run_settings, axis, value)
+            setattr(run_settings, attribute, value)
             begin = time.perf_counter()
-            metrics = run_one(backend, data, run_settings, out_dir / f"{axis}{value}", extractor)
+            metrics = run_one(backend, data, run_settings, out_dir / f"{prefix}{value}", extractor)
             point = {axis: value, "SR": metrics["SR"], "SPL": metrics["SPL"], "SR_CI": metrics.get("CI", {}).get("SR"),
-                     "seconds": round(time.perf_counter() - begin, 2), "cost_per_decision": metrics.get("cost_per_decision")}
+                     "seconds": round(time.perf_counter() - begin, 2), "cost_per_decision": metrics.get("cost_per_decision"),
+                     "skipped_verification": metrics.get("decision_flags", {}).get("skipped_verification"),
+                     "decisions": metrics.get("decisions")}
             result[axis].append(point)
             if progress:
-                progress(f"{axis}={value}", metrics)
+                progress(f"{prefix}={value}", metrics)
     atomic_write_json(out_dir / "sweep.json", result)
     plot_sweep(result, out_dir)
     return result
@@ -160,7 +168,7 @@ def plot_sweep(result: dict, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    for axis, label in (("K", "candidates K"), ("P", "verification samples P")):
+    for axis, (_, _, label) in SWEEP_AXES.items():
         points = result.get(axis) or []
         if not points:
             continue
