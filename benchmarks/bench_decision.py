@@ -70,6 +70,8 @@ def main() -> None:
                         help="hf: most rows (prompts x samples) decoded at once (the backend's batch_size)")
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--temperature", type=float, default=None,
+                        help="candidate sampling temperature (default: dvvln eval's)")
     parser.add_argument("--backend", choices=("hf", "vllm"), default="hf",
                         help="vllm: in process, its own prefix cache (emptied before every run); --sharing on only")
     parser.add_argument("--eager", action="store_true", help="vllm: no graph compilation (saves minutes on a CPU)")
@@ -81,6 +83,8 @@ def main() -> None:
 
     root = resolve_data_root(args.data)
     settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, K=4, P=4, R=1)
+    if args.temperature is not None:
+        settings.temperature = args.temperature
     data = load_eval_data(root, settings)
     if args.backend == "vllm":
         if args.sharing != "on":
@@ -125,7 +129,8 @@ def main() -> None:
     base_label = modes[0] if "greedy" not in modes else "greedy"
     base = statistics.median(timings[base_label])
     print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
-          f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; {args.rounds} round(s)")
+          f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; temperature {settings.temperature}; "
+          f"{args.rounds} round(s)")
     print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'per round':>17} {'calls/dec':>9} {'verified':>8} "
           f"{'agreed':>7} {'reused tok':>10} {'expert %':>8}")
     for label, values in timings.items():
