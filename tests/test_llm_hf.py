@@ -156,13 +156,19 @@ def test_small_batch_size_and_token_budget_give_same_results(tiny_dir, backend):
     assert small.score(PROMPTS, [" a"] * 4) == pytest.approx(backend.score(PROMPTS, [" a"] * 4), abs=1e-4)
 
 
-def test_from_model_and_bf16_autocast(backend):
+def test_from_model_and_bf16_autocast(backend, tiny_dir):
     wrapped = HFBackend.from_model(backend.model, backend.tokenizer, autocast=True)
     out = wrapped.generate(PROMPTS[:2], max_new_tokens=4)
     assert [len(row) for row in out] == [1, 1]
     approx = wrapped.score(PROMPTS[:1], [" the stairs"])[0]
     exact = backend.score(PROMPTS[:1], [" the stairs"])[0]
     assert approx == pytest.approx(exact, rel=0.1, abs=0.5)
+    # the arithmetic each backend's results come from, as runs record it
+    assert backend.numerics == "cpu:float32" and backend.info()["numerics"] == "cpu:float32"
+    assert wrapped.numerics == "cpu:float32+bf16-autocast"
+    own = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False)  # the exact head rewires its model
+    exact_head = HFBackend.from_model(own.model, own.tokenizer, autocast=True, exact_scores=True)
+    assert exact_head.numerics == "cpu:float32+bf16-autocast+fp32-scores"
 
 
 def test_prompt_too_long_is_rejected(backend):

@@ -68,3 +68,29 @@ def test_traces_and_metrics(line_world, tmp_path):
         assert all(len(c["tfv"]) == 2 for c in step["candidates"])
     submission = json.loads((tmp_path / "out" / "submission.json").read_text())
     assert [s["instr_id"] for s in submission] == ["7_0", "7_1", "7_2", "8_0", "8_1", "8_2"]
+
+
+def test_runs_record_their_numerics_and_a_resume_on_other_arithmetic_warns(line_world, tmp_path):
+    def stop_after_three(record):
+        if len(read_results(tmp_path / "run" / "results.jsonl")) == 3:
+            raise Killed
+
+    first = rule_backend()
+    first.numerics = "cpu:float32+bf16-autocast"
+    with pytest.raises(Killed):
+        _runner(line_world, tmp_path / "run", backend=first, on_episode=stop_after_three).run()
+    second = rule_backend()
+    second.numerics = "cpu:float32"
+    with pytest.warns(RuntimeWarning, match=r"other numerics \(3 on cpu:float32\+bf16-autocast\)"):
+        metrics = _runner(line_world, tmp_path / "run", backend=second).run().metrics
+    assert metrics["numerics"] == {"cpu:float32+bf16-autocast": 3, "cpu:float32": 3}
+    records = read_results(tmp_path / "run" / "results.jsonl").values()
+    assert sorted(r["numerics"] for r in records) == ["cpu:float32"] * 3 + ["cpu:float32+bf16-autocast"] * 3
+    # the same arithmetic resumes silently; a backend that reports none is "unrecorded"
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _runner(line_world, tmp_path / "run", backend=second).run().new_episodes == 0
+    plain = _runner(line_world, tmp_path / "plain").run().metrics
+    assert plain["numerics"] == {"unrecorded": 6}

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from dvvln.cli.common import DataOption, data_root_or_exit
+from dvvln.cli.model import parse_autocast
 
 SelectorOpt = typer.Option("dual", "--selector", help="greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive.")
 AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world, r2r), an adapter directory from dvvln train, or none.")
@@ -33,6 +34,10 @@ BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in loc
 EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
 ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
 ExampleOpt = typer.Option(None, "--example/--no-example", help="Include the in-context example in navigation prompts (default: as the adapter was trained; with no adapter, yes).")
+AutocastOpt = typer.Option(
+    "auto", "--autocast", help="hf backend: bf16 autocast over fp32 weights, auto (on CPUs with native bf16), on or off; "
+    "results differ between the two (metrics.json records the numerics)."
+)
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
@@ -54,11 +59,20 @@ def _load(data, settings):
         raise typer.Exit(2) from error
 
 
-def _backend(backend, model, adapter, base_url, threads):
+def _backend_options(backend: str, autocast: str) -> dict:
+    """Options only the local HF backend takes, checked before anything loads."""
+    if autocast == "auto":
+        return {}
+    if backend != "hf":
+        raise typer.BadParameter(f"--autocast applies to --backend hf, not {backend}")
+    return {"autocast": parse_autocast(autocast)}
+
+
+def _backend(backend, model, adapter, base_url, threads, options=None):
     from dvvln.eval.setup import make_backend
 
     try:
-        return make_backend(backend, model=model, adapter=adapter, base_url=base_url, threads=threads)
+        return make_backend(backend, model=model, adapter=adapter, base_url=base_url, threads=threads, **(options or {}))
     except (FileNotFoundError, ValueError, ImportError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
@@ -89,11 +103,12 @@ def eval_command(
     model: Optional[str] = ModelOpt, backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt,
     temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
-    example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt,
+    example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
     """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json and per-step traces."""
+    options = _backend_options(backend, autocast)
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
@@ -104,13 +119,14 @@ def eval_command(
         from dvvln.eval.distributed import run_sharded
 
         metrics = run_sharded(eval_data, settings, out, backend=backend, model=model, adapter=adapter,
-                              base_url=base_url, address=ray, workers=workers, threads=threads)
+                              base_url=base_url, address=ray, workers=workers, threads=threads,
+                              backend_options=options)
     else:
         from dvvln.eval.experiments import run_one
 
-        llm = _backend(backend, model, adapter, base_url, threads)
+        llm = _backend(backend, model, adapter, base_url, threads, options)
         metrics = run_one(llm, eval_data, settings, out)
-    typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI") if k in metrics}))
+    typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI", "numerics") if k in metrics}))
     typer.echo(f"wrote {out / 'submission.json'} and {out / 'metrics.json'}")
 
 
@@ -122,16 +138,18 @@ def ablate_command(
     verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt,
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
+    autocast: str = AutocastOpt,
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
 
+    options = _backend_options(backend, autocast)
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
-    llm = _backend(backend, model, adapter, base_url, threads)
+    llm = _backend(backend, model, adapter, base_url, threads, options)
     rows = ablate(llm, eval_data, settings, out, modes=[m.strip() for m in modes.split(",") if m.strip()],
                   progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} ({m['episodes']} episodes)"))
     _print_rows(rows, f"{dataset} {split}: {len(eval_data.episodes)} episodes, K={K} P={P} R={R} seed={seed}")
@@ -150,18 +168,20 @@ def sweep_command(
     ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4); empty skips the axis."),
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
+    autocast: str = AutocastOpt,
 ) -> None:
     """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
 
     axes = {"K": _number_list(ks, int, "--Ks"), "P": _number_list(ps, int, "--Ps"),
             "temperature": _number_list(temperatures, float, "--temperatures")}
+    options = _backend_options(backend, autocast)
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
-    llm = _backend(backend, model, adapter, base_url, threads)
+    llm = _backend(backend, model, adapter, base_url, threads, options)
     result = sweep(llm, eval_data, settings, out, ks=axes["K"], ps=axes["P"], temperatures=axes["temperature"],
                    selector=selector, progress=lambda name, m: typer.echo(f"{name}: SR {m['SR']:.1f} SPL {m['SPL']:.1f}"))
     for axis in (a for a, values in axes.items() if values):
@@ -201,6 +221,7 @@ def demo_command(
     modes: str = typer.Option("greedy,vote,tfv,mev,dual", "--modes", help="Selectors to compare (the paper's ablation rows; add dual-ev, dual-adaptive)."),
     adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world, r2r)."),
     threads: Optional[int] = ThreadsOpt,
+    autocast: str = AutocastOpt,
 ) -> None:
     """The main job on the embedded default: build a small synthetic world, load the embedded SmolLM2 with
     the shipped adapter, run the ablation on a val_unseen slice and print the table."""
@@ -208,6 +229,7 @@ def demo_command(
     from dvvln.eval.report import build_report
     from dvvln.world import WorldConfig, build_world
 
+    options = _backend_options("hf", autocast)
     begin = time.perf_counter()
     world = out / "world"
     if not (world / "manifest.json").is_file():
@@ -217,7 +239,7 @@ def demo_command(
     settings.extra = {"adapter": adapter, "model": "embedded", "backend": "hf"}
     eval_data = _load(world, settings)
     typer.echo(f"loading the embedded model with adapter {adapter!r} ...")
-    llm = _backend("hf", None, adapter, None, threads)
+    llm = _backend("hf", None, adapter, None, threads, options)
     rows = ablate(llm, eval_data, settings, out / "ablation", modes=[m.strip() for m in modes.split(",") if m.strip()],
                   progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
     _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, K=4 P=4 R=1, seed {seed}")

@@ -6,6 +6,11 @@ once (flushed and fsynced), so a killed run resumes without losing or repeating 
 episode; a torn last line is ignored. At the end ``submission.json`` (leaderboard
 format) and ``metrics.json`` (metrics with 95% intervals, counts, cost) are written
 atomically.
+
+Each record carries the backend's ``numerics`` (e.g. ``cpu:float32+bf16-autocast``)
+when the backend reports one: greedy trajectories are the same run to run only on the
+same arithmetic, so resuming a run on a machine that computes differently (a CPU
+without native bf16 runs fp32) warns, and metrics.json counts the episodes per path.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -166,6 +172,9 @@ class EvalRunner:
             "cost": {k: round(v, 6) for k, v in cost.items()},
             "steps": trace,
         }
+        numerics = getattr(self.navigator.backend, "numerics", None)
+        if numerics:
+            record["numerics"] = numerics
         sink.write(json.dumps(record) + "\n")
         sink.flush()
         os.fsync(sink.fileno())
@@ -173,6 +182,20 @@ class EvalRunner:
         self.counts[f"ended_by_{state.ended_by}"] += 1
         if self.on_episode is not None:
             self.on_episode(record)
+
+    def _check_numerics(self) -> None:
+        """Warn when the episodes already in the results file were computed on other
+        arithmetic than the backend that will compute the rest."""
+        current = getattr(self.navigator.backend, "numerics", None)
+        if not current:
+            return
+        earlier = Counter(r.get("numerics", "unrecorded") for r in read_results(self.results_path).values())
+        other = {path: count for path, count in earlier.items() if path != current}
+        if other:
+            listed = ", ".join(f"{count} on {path}" for path, count in sorted(other.items()))
+            warnings.warn(f"{self.results_path}: resuming a run whose finished episodes were computed with other "
+                          f"numerics ({listed}) on a backend running {current}; the rest may take different "
+                          "trajectories than one uninterrupted run would", RuntimeWarning, stacklevel=3)
 
     def finalize(self) -> dict:
         """Write submission.json and metrics.json from everything in results.jsonl."""
@@ -201,6 +224,7 @@ class EvalRunner:
             "usage_this_process": usage,
             "wall_seconds_this_process": round(self.seconds, 3),
             "config": self.config,
+            "numerics": dict(Counter(done[e.episode_id].get("numerics", "unrecorded") for e in self.episodes)),
         })
         # cost per decision from the per-episode records, so a resumed run still reports it
         costed = [done[e.episode_id] for e in self.episodes if "cost" in done[e.episode_id]]
@@ -215,5 +239,7 @@ class EvalRunner:
     def run(self) -> RunSummary:
         pending = self.pending()
         resumed = len(self.episodes) - len(pending)
+        if pending and resumed:
+            self._check_numerics()
         new = self.run_episodes(pending)
         return RunSummary(self.finalize(), new, resumed)

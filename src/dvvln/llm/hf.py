@@ -331,6 +331,18 @@ class HFBackend(UsageAccounting):
         finally:
             self._call_store = None
 
+    @property
+    def numerics(self) -> str:
+        """The arithmetic the results come from, e.g. ``cpu:float32+bf16-autocast``:
+        the same seed gives the same trajectories only on the same path (bf16 autocast
+        rounds differently from fp32), so runs record it with every episode."""
+        path = f"{self.device.type}:{str(self.dtype).replace('torch.', '')}"
+        if self.autocast:
+            path += "+bf16-autocast"
+            if self._exact_head is not None:
+                path += "+fp32-scores"
+        return path
+
     def info(self) -> dict[str, Any]:
         """What is loaded, for ``dvvln model info`` and run records."""
         data: dict[str, Any] = {
@@ -340,6 +352,7 @@ class HFBackend(UsageAccounting):
             "parameters": self._parameter_count,
             "dtype": str(self.dtype).replace("torch.", ""),
             "autocast_bf16": self.autocast,
+            "numerics": self.numerics,
             "bf16_weights": self.bf16_weights,
             "gqa_attention": self.gqa_attention,
             "exact_scoring_head": self._exact_head is not None,

@@ -86,6 +86,7 @@ class VLLMBackend(UsageAccounting):
                        seed=seed, **options)
         self.tokenizer = self.llm.get_tokenizer()
         self.max_model_len = max_model_len
+        self.dtype = dtype
         self.engine_options = options
         self.name = name or f"vllm:{Path(str(model or 'embedded')).name}"
         self.usage = TokenUsage()
@@ -98,8 +99,15 @@ class VLLMBackend(UsageAccounting):
         """Empty vLLM's prefix cache (benchmarks start every mode from nothing)."""
         self.llm.reset_prefix_cache()
 
+    @property
+    def numerics(self) -> str:
+        """The engine's weight dtype (see HFBackend.numerics); vLLM's kernels are its own."""
+        engine = getattr(self.llm, "llm_engine", None)
+        dtype = getattr(getattr(engine, "model_config", None), "dtype", None)
+        return f"vllm:{str(dtype).replace('torch.', '') if dtype is not None else self.dtype}"
+
     def info(self) -> dict[str, Any]:
-        return {"name": self.name, "model_dir": str(self.model_dir), "adapter": self.adapter,
+        return {"name": self.name, "numerics": self.numerics, "model_dir": str(self.model_dir), "adapter": self.adapter,
                 "max_model_len": self.max_model_len,
                 "prefix_caching": bool(self.engine_options.get("enable_prefix_caching"))}
 
