@@ -70,6 +70,8 @@ def main() -> None:
                         help="hf: most rows (prompts x samples) decoded at once (the backend's batch_size)")
     parser.add_argument("--modes", default="greedy,dual,dual-ev,dual-adaptive")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--autocast", choices=("auto", "on", "off"), default="auto",
+                        help="hf: bf16 autocast over fp32 weights (auto: on CPUs with native bf16)")
     parser.add_argument("--temperature", type=float, default=None,
                         help="candidate sampling temperature (default: dvvln eval's)")
     parser.add_argument("--backend", choices=("hf", "vllm"), default="hf",
@@ -92,7 +94,8 @@ def main() -> None:
         backend = make_backend("vllm", model=args.model, adapter=None if args.adapter == "none" else args.adapter,
                                enforce_eager=args.eager)
     else:
-        backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
+        autocast = {"auto": "auto", "on": True, "off": False}[args.autocast]
+        backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads, autocast=autocast)
         if args.batch_size:
             backend.batch_size = args.batch_size
     variants = {"all": ("on", "call", "off"), "on": ("on",), "call": ("call",), "off": ("off",)}[args.sharing]
@@ -128,7 +131,7 @@ def main() -> None:
         backend.prefix_sharing, backend.prefix_store = True, store
     base_label = modes[0] if "greedy" not in modes else "greedy"
     base = statistics.median(timings[base_label])
-    print(f"backend {backend.name}; {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
+    print(f"backend {backend.name} ({getattr(backend, 'numerics', 'numerics unknown')}); {len(contexts)} reference-path decisions from {len(data.episodes)} episodes "
           f"of {args.dataset}/{args.split}; batches of {args.batch}; K=4 P=4 R=1; temperature {settings.temperature}; "
           f"{args.rounds} round(s)")
     print(f"{'mode':<24} {'s/decision':>10} {'vs greedy':>9} {'per round':>17} {'calls/dec':>9} {'verified':>8} "
