@@ -54,10 +54,10 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     assert CliRunner().invoke(app, args).exit_code == 0
     assert (out / "results.jsonl").read_text() == before
     # the arithmetic is recorded, and --autocast chooses it
-    from dvvln.llm.hf import cpu_has_fast_bf16
+    from dvvln.llm.hf import cpu_has_fast_bf16, cpu_kernel_family
 
-    bf16 = "cpu:float32+bf16-autocast+fp32-scores"
-    assert metrics["numerics"] == {(bf16 if cpu_has_fast_bf16() else "cpu:float32"): 1}
+    bf16 = f"{cpu_kernel_family()}:float32+bf16-autocast+fp32-scores"
+    assert metrics["numerics"] == {(bf16 if cpu_has_fast_bf16() else f"{cpu_kernel_family()}:float32"): 1}
     forced = [str(tmp_path / "bf16") if a == str(out) else a for a in args] + ["--autocast", "on"]
     assert CliRunner().invoke(app, forced).exit_code == 0
     assert json.loads((tmp_path / "bf16" / "metrics.json").read_text())["numerics"] == {bf16: 1}

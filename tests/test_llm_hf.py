@@ -164,11 +164,15 @@ def test_from_model_and_bf16_autocast(backend, tiny_dir):
     exact = backend.score(PROMPTS[:1], [" the stairs"])[0]
     assert approx == pytest.approx(exact, rel=0.1, abs=0.5)
     # the arithmetic each backend's results come from, as runs record it
-    assert backend.numerics == "cpu:float32" and backend.info()["numerics"] == "cpu:float32"
-    assert wrapped.numerics == "cpu:float32+bf16-autocast"
+    from dvvln.llm.hf import cpu_has_fast_bf16, cpu_kernel_family
+
+    family = cpu_kernel_family()
+    assert family.startswith("cpu-") and family.endswith("-bf16") == cpu_has_fast_bf16()
+    assert backend.numerics == f"{family}:float32" and backend.info()["numerics"] == backend.numerics
+    assert wrapped.numerics == f"{family}:float32+bf16-autocast"
     own = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=False)  # the exact head rewires its model
     exact_head = HFBackend.from_model(own.model, own.tokenizer, autocast=True, exact_scores=True)
-    assert exact_head.numerics == "cpu:float32+bf16-autocast+fp32-scores"
+    assert exact_head.numerics == f"{family}:float32+bf16-autocast+fp32-scores"
 
 
 def test_prompt_too_long_is_rejected(backend):

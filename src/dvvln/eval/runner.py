@@ -7,7 +7,7 @@ episode; a torn last line is ignored. At the end ``submission.json`` (leaderboar
 format) and ``metrics.json`` (metrics with 95% intervals, counts, cost) are written
 atomically.
 
-Each record carries the backend's ``numerics`` (e.g. ``cpu:float32+bf16-autocast``)
+Each record carries the backend's ``numerics`` (e.g. ``cpu-avx512-bf16:float32+bf16-autocast``)
 when the backend reports one: greedy trajectories are the same run to run only on the
 same arithmetic, so resuming a run on a machine that computes differently (a CPU
 without native bf16 runs fp32) warns, and metrics.json counts the episodes per path.

@@ -39,6 +39,17 @@ from dvvln.llm.util import apply_chat_template, check_generate_args, common_pref
 
 
 @lru_cache(maxsize=1)
+def cpu_kernel_family() -> str:
+    """``cpu-<torch's vector ISA>`` plus ``-bf16`` where bf16 is native, e.g.
+    ``cpu-avx512-bf16``: the CPUs on which the same model computes the same numbers."""
+    try:
+        capability = str(torch.backends.cpu.get_cpu_capability()).lower()
+    except (AttributeError, RuntimeError):
+        capability = "unknown"
+    return f"cpu-{capability}" + ("-bf16" if cpu_has_fast_bf16() else "")
+
+
+@lru_cache(maxsize=1)
 def cpu_has_fast_bf16() -> bool:
     """True when the CPU has native bf16 matrix instructions (AVX512-BF16 or AMX),
     where bf16 autocast speeds up prefill about 3x; elsewhere it is emulated."""
@@ -333,10 +344,12 @@ class HFBackend(UsageAccounting):
 
     @property
     def numerics(self) -> str:
-        """The arithmetic the results come from, e.g. ``cpu:float32+bf16-autocast``:
+        """The arithmetic the results come from, e.g. ``cpu-avx512-bf16:float32+bf16-autocast``:
         the same seed gives the same trajectories only on the same path (bf16 autocast
-        rounds differently from fp32), so runs record it with every episode."""
-        path = f"{self.device.type}:{str(self.dtype).replace('torch.', '')}"
+        rounds differently from fp32, and the kernels differ between CPUs with and
+        without native bf16), so runs record it with every episode."""
+        device = cpu_kernel_family() if self.device.type == "cpu" else self.device.type
+        path = f"{device}:{str(self.dtype).replace('torch.', '')}"
         if self.autocast:
             path += "+bf16-autocast"
             if self._exact_head is not None:
