@@ -23,6 +23,14 @@ from dvvln.llm.base import LLMBackend
 
 SELECTOR_NAMES = ("greedy", "vote", "tfv", "mev", "dual", "dual-ev", "dual-adaptive")
 
+CANDIDATE_TEMPERATURE = 0.2
+"""Default temperature of the K candidates. The paper states none. Chosen on val_seen
+(R2R and the synthetic world) from 0.2 / 0.4 / 0.7 with the shipped adapters: the
+paper's dual picked the expert's action as often or more at 0.2, and verified about
+half as many decisions as at 0.7, since more steps' K samples agree (README,
+"Candidate temperature"). With verifiers that carry more signal a higher temperature
+may pay; ``dvvln sweep --temperatures`` measures it."""
+
 
 def derive_seed(seed: int, *parts: object) -> int:
     digest = hashlib.sha256(":".join(str(p) for p in (seed, *parts)).encode()).digest()
@@ -59,7 +67,7 @@ class GreedySelector:
 class VoteSelector:
     name = "vote"
 
-    def __init__(self, samples: int = 4, temperature: float = 0.7):
+    def __init__(self, samples: int = 4, temperature: float = CANDIDATE_TEMPERATURE):
         self.samples = samples
         self.temperature = temperature
         self.verifiers: list = []
@@ -71,7 +79,7 @@ class VoteSelector:
 class VerifiedSelector:
     """Scores every candidate with its verifiers in one batched call per verifier."""
 
-    def __init__(self, name: str, verifiers: Sequence, samples: int = 4, temperature: float = 0.7):
+    def __init__(self, name: str, verifiers: Sequence, samples: int = 4, temperature: float = CANDIDATE_TEMPERATURE):
         self.name = name
         self.verifiers = list(verifiers)
         self.samples = samples
@@ -90,7 +98,7 @@ class AdaptiveDualSelector:
 
     name = "dual-adaptive"
 
-    def __init__(self, samples: int = 4, judgements: int = 4, entities: int = 1, temperature: float = 0.7,
+    def __init__(self, samples: int = 4, judgements: int = 4, entities: int = 1, temperature: float = CANDIDATE_TEMPERATURE,
                  verify_temperature: float = 1.0):
         self.samples = samples
         self.temperature = temperature
@@ -127,7 +135,7 @@ class AdaptiveDualSelector:
         return [best_index(candidates) for _, candidates in items]
 
 
-def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: float = 0.7,
+def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: float = CANDIDATE_TEMPERATURE,
                   verify_temperature: float = 1.0) -> Selector:
     if name == "greedy":
         return GreedySelector()

@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from dvvln.agent.selectors import CANDIDATE_TEMPERATURE
 from dvvln.cli.common import DataOption, data_root_or_exit
 from dvvln.cli.model import parse_autocast
 
@@ -26,7 +27,7 @@ KOpt = typer.Option(4, "--K", help="Candidates sampled per step.")
 POpt = typer.Option(4, "--P", help="Verification samples per candidate (and per masked entity).")
 ROpt = typer.Option(1, "--R", help="Instruction entities masked per step (MEV); the paper's worked example uses one.")
 SeedOpt = typer.Option(0, "--seed", help="Seed of every sampled draw.")
-TempOpt = typer.Option(0.7, "--temperature", help="Sampling temperature of the K candidates.")
+TempOpt = typer.Option(CANDIDATE_TEMPERATURE, "--temperature", help="Sampling temperature of the K candidates (top-p 0.95); chosen on val_seen, README.")
 VTempOpt = typer.Option(1.0, "--verify-temperature", help="Temperature of verification samples (1.0 samples the model's own probability).")
 CaptionsOpt = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized, navgpt, navcot.")
 CaptionWordsOpt = typer.Option(12, "--caption-words", help="Cut option captions to N words (0 = whole); match the adapter's training labels.")

@@ -10,7 +10,7 @@ from typing import Optional
 from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
 from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.prompts import TFV_PROMPT_STYLE
-from dvvln.agent.selectors import make_selector
+from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, make_selector
 from dvvln.agent.verification import TrueFalseVerifier
 from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
@@ -65,7 +65,7 @@ class EvalSettings:
     K: int = 4
     P: int = 4
     R: int = 1
-    temperature: float = 0.7
+    temperature: float = CANDIDATE_TEMPERATURE
     verify_temperature: float = 1.0
     top_p: float = 0.95
     max_new_tokens: int = 40
