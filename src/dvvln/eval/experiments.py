@@ -138,7 +138,8 @@ def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: 
           progress: Optional[Callable[[str, dict], None]] = None, temperatures: Sequence[float] = ()) -> dict:
     """K in ks at the operating P, then P in ps at the operating K (paper, sensitivity), then,
     when asked, the candidate temperature at the operating K and P: the paper states no
-    temperature, so ours (0.7) is a choice a user may want to check. An empty axis is skipped."""
+    temperature, so ours (agent.selectors.CANDIDATE_TEMPERATURE) is a choice to check
+    against one's own model and verifiers. An empty axis is skipped."""
     out_dir = Path(out_dir)
     result = {"selector": selector, "settings": settings.as_dict(), "K": [], "P": [], "temperature": []}
     for axis, values in (("K", ks), ("P", ps), ("temperature", temperatures)):
