@@ -138,3 +138,13 @@ def test_sweep_command_rejects_a_malformed_axis(line_world, tmp_path):
     result = CliRunner().invoke(app, ["sweep", "--data", str(line_world), "--out", str(tmp_path / "s"),
                                       "--temperatures", "0.4,hot"])
     assert result.exit_code == 2 and "--temperatures" in result.output
+
+
+def test_ablation_over_fewer_episodes_than_its_results_hold(line_world, tmp_path):
+    settings = EvalSettings(split="val_seen", K=4, P=2, R=1)
+    ablate(rule_backend(), load_eval_data(line_world, settings), settings, tmp_path / "abl", modes=["greedy", "vote"])
+    fewer = EvalSettings(split="val_seen", K=4, P=2, R=1, limit=3)
+    rows = ablate(rule_backend(), load_eval_data(line_world, fewer), fewer, tmp_path / "abl", modes=["greedy", "vote"])
+    assert [r["episodes"] for r in rows] == [3, 3]
+    value, low, high = rows[1]["paired"]["SR_minus_greedy"]
+    assert value == pytest.approx(rows[1]["SR"] - rows[0]["SR"], abs=0.01) and low <= value <= high

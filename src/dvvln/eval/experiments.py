@@ -84,9 +84,12 @@ def paired_differences(out_dir: Path, modes: Sequence[str], data: EvalData, base
     from dvvln.eval.runner import RESULTS, read_results
 
     success = {}
+    wanted = {e.episode_id for e in data.episodes}
     for mode in modes:
         records = read_results(Path(out_dir) / mode / RESULTS)
-        scores, _ = score_predictions({k: r["trajectory"] for k, r in records.items()}, data.episodes, data.graphs,
+        # a results file may hold more episodes than this run's (a larger --limit before)
+        trajectories = {k: r["trajectory"] for k, r in records.items() if k in wanted}
+        scores, _ = score_predictions(trajectories, data.episodes, data.graphs,
                                       data.bbox, partial=True, bootstrap=0)
         success[mode] = {s.episode_id: s.SR for s in scores}
     out: dict[str, dict] = {}
