@@ -30,6 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from dvvln.cli.model import parse_autocast
 from dvvln.env.nav_env import NavEnv
 from dvvln.eval.experiments import run_one
 from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
@@ -94,8 +95,8 @@ def main() -> None:
         backend = make_backend("vllm", model=args.model, adapter=None if args.adapter == "none" else args.adapter,
                                enforce_eager=args.eager)
     else:
-        autocast = {"auto": "auto", "on": True, "off": False}[args.autocast]
-        backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads, autocast=autocast)
+        backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads,
+                               autocast=parse_autocast(args.autocast))
         if args.batch_size:
             backend.batch_size = args.batch_size
     variants = {"all": ("on", "call", "off"), "on": ("on",), "call": ("call",), "off": ("off",)}[args.sharing]

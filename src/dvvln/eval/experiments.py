@@ -16,9 +16,9 @@ PAPER_ABLATION = ("greedy", "vote", "tfv", "mev", "dual")
 EXTRA_MODES = ("dual-ev", "dual-adaptive")
 SWEEP_K = (1, 2, 4, 6, 8)
 SWEEP_P = (1, 2, 4, 6)
-# the sweep's axes: the setting each varies, its run-folder prefix and its plot label
-SWEEP_AXES = {"K": ("K", "K", "candidates K"), "P": ("P", "P", "verification samples P"),
-              "temperature": ("temperature", "T", "candidate sampling temperature")}
+# the sweep's axes (each an EvalSettings field): its run-folder prefix and its plot label
+SWEEP_AXES = {"K": ("K", "candidates K"), "P": ("P", "verification samples P"),
+              "temperature": ("T", "candidate sampling temperature")}
 TABLE_KEYS = ("SR", "SPL", "NE", "OSR", "nDTW")
 
 
@@ -146,11 +146,11 @@ def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: 
     out_dir = Path(out_dir)
     result = {"selector": selector, "settings": settings.as_dict(), "K": [], "P": [], "temperature": []}
     for axis, values in (("K", ks), ("P", ps), ("temperature", temperatures)):
-        attribute, prefix, _ = SWEEP_AXES[axis]
+        prefix, _ = SWEEP_AXES[axis]
         for value in values:
             run_settings = copy.deepcopy(settings)
             run_settings.selector = selector
-            setattr(run_settings, attribute, value)
+            setattr(run_settings, axis, value)
             begin = time.perf_counter()
             metrics = run_one(backend, data, run_settings, out_dir / f"{prefix}{value}", extractor)
             point = {axis: value, "SR": metrics["SR"], "SPL": metrics["SPL"], "SR_CI": metrics.get("CI", {}).get("SR"),
@@ -172,7 +172,7 @@ def plot_sweep(result: dict, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    for axis, (_, _, label) in SWEEP_AXES.items():
+    for axis, (_, label) in SWEEP_AXES.items():
         points = result.get(axis) or []
         if not points:
             continue

@@ -111,8 +111,8 @@ class EvalRunner:
     def results_path(self) -> Path:
         return self.out_dir / RESULTS
 
-    def pending(self) -> list[Episode]:
-        done = read_results(self.results_path)
+    def pending(self, done: Optional[dict[str, dict]] = None) -> list[Episode]:
+        done = read_results(self.results_path) if done is None else done
         return [e for e in self.episodes if e.episode_id not in done]
 
     def run_episodes(self, episodes: Sequence[Episode]) -> int:
@@ -183,13 +183,13 @@ class EvalRunner:
         if self.on_episode is not None:
             self.on_episode(record)
 
-    def _check_numerics(self) -> None:
+    def _check_numerics(self, done: dict[str, dict]) -> None:
         """Warn when the episodes already in the results file were computed on other
         arithmetic than the backend that will compute the rest."""
         current = getattr(self.navigator.backend, "numerics", None)
         if not current:
             return
-        earlier = Counter(r.get("numerics", "unrecorded") for r in read_results(self.results_path).values())
+        earlier = Counter(r.get("numerics", "unrecorded") for r in done.values())
         other = {path: count for path, count in earlier.items() if path != current}
         if other:
             listed = ", ".join(f"{count} on {path}" for path, count in sorted(other.items()))
@@ -237,9 +237,10 @@ class EvalRunner:
         return metrics
 
     def run(self) -> RunSummary:
-        pending = self.pending()
+        done = read_results(self.results_path)
+        pending = self.pending(done)
         resumed = len(self.episodes) - len(pending)
         if pending and resumed:
-            self._check_numerics()
+            self._check_numerics(done)
         new = self.run_episodes(pending)
         return RunSummary(self.finalize(), new, resumed)
