@@ -14,6 +14,8 @@ padded batch, and a shard batches different prompts together than a single run d
 from __future__ import annotations
 
 import json
+import re
+import warnings
 from pathlib import Path
 
 import pytest
@@ -258,14 +260,21 @@ def test_killed_worker_is_replaced_and_its_episodes_rerun(ray_cluster, world, ti
 def test_resume_from_a_killed_sharded_run(ray_cluster, world, tiny_model, reference, tmp_path):
     """The state a SIGKILLed driver leaves: some merged records, some only in shard
     files (one torn mid-write, one a copy of a merged record)."""
-    records = [json.dumps(r) for r in read_results(reference / "results.jsonl").values()]
+    finished = list(read_results(reference / "results.jsonl").values())
+    assert {r["numerics"] for r in finished} == {finished[0]["numerics"]}
+    for record in finished[:2]:  # as if the killed run had computed these on another CPU
+        record["numerics"] = "cpu-amx:float32+bf16-autocast"
+    records = [json.dumps(r) for r in finished]
     out = tmp_path / "run"
     (out / SHARDS_DIR).mkdir(parents=True)
     (out / "results.jsonl").write_text("\n".join(records[:2]) + "\n")
     (out / SHARDS_DIR / "0.jsonl").write_text(records[1] + "\n" + records[2] + "\n" + records[3][:40])
     (out / SHARDS_DIR / "1.jsonl").write_text(records[4] + "\n")
-    metrics = _sharded(world, tiny_model, out, FaultPlan(digest=True))
+    with pytest.warns(RuntimeWarning, match=r"other numerics \(2 on cpu-amx:float32\+bf16-autocast\) on a backend "
+                                             + re.escape(f"running {finished[5]['numerics']};")):
+        metrics = _sharded(world, tiny_model, out, FaultPlan(digest=True))
     _check_same_as_reference(out, reference, metrics)
+    assert metrics["numerics"] == {"cpu-amx:float32+bf16-autocast": 2, finished[5]["numerics"]: 6}
     info = metrics["distributed"]
     assert (info["resumed_episodes"], info["recovered_from_shard_files"], info["pending_episodes"]) == (2, 2, 4)
     assert sum(s["finished"] for s in info["shards"]) == 4
@@ -278,8 +287,11 @@ def test_a_shard_that_keeps_dying_stops_the_run_resumably(ray_cluster, world, ti
     kept = read_results(tmp_path / "run" / "results.jsonl")
     assert len(kept) < 8
     settings = EvalSettings(**SETTINGS)
-    metrics = run_sharded(load_eval_data(world, settings), settings, tmp_path / "run", model=tiny_model, workers=1,
-                          backend_options=HF_OPTIONS, wrap_backend=FaultPlan(digest=True))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        metrics = run_sharded(load_eval_data(world, settings), settings, tmp_path / "run", model=tiny_model,
+                              workers=1, backend_options=HF_OPTIONS, wrap_backend=FaultPlan(digest=True))
+    assert not [w for w in caught if "other numerics" in str(w.message)]  # same arithmetic: a silent resume
     _check_same_as_reference(tmp_path / "run", reference, metrics)
     assert metrics["distributed"]["resumed_episodes"] + metrics["distributed"]["recovered_from_shard_files"] >= len(kept)
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
-from dvvln.eval.runner import RESULTS, EvalRunner, _repair_tail, read_results
+from dvvln.eval.runner import RESULTS, EvalRunner, _repair_tail, read_results, warn_on_other_numerics
 from dvvln.eval.setup import EvalData, EvalSettings, make_backend, make_navigator
 from dvvln.llm.base import TokenUsage
 
@@ -366,6 +366,8 @@ def run_sharded(
                                dict(backend_options or {})),
                    wrap_backend, max_retries, cpus_per_worker, poll_seconds, progress, len(wanted))
             merge_shard_files(out, sink)
+            if len(wanted) > len(pending):
+                _check_resumed_numerics(sink.path, set(pending))
     finally:
         sink.close()
         if started_ray:
@@ -389,6 +391,15 @@ def run_sharded(
 
     atomic_write_json(out / METRICS, metrics)
     return metrics
+
+
+def _check_resumed_numerics(results_path: Path, this_run: set[str]) -> None:
+    """The sharded twin of EvalRunner's resume check: the workers' arithmetic is only
+    known from the records they wrote, so it is checked after they ran."""
+    records = read_results(results_path)
+    current = {r["numerics"] for key, r in records.items() if key in this_run and "numerics" in r}
+    warn_on_other_numerics(results_path, (r for key, r in records.items() if key not in this_run), current,
+                           stacklevel=4)
 
 
 def _drive(eval_data, settings, out, sink, pending, workers, info, totals, observer_totals, spec,

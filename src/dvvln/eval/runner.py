@@ -22,7 +22,7 @@ import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterable, Optional, Sequence
 
 from dvvln.agent.navigator import Navigator
 from dvvln.env.datasets import Episode
@@ -80,6 +80,23 @@ class RunSummary:
     metrics: dict
     new_episodes: int
     resumed_episodes: int
+
+
+def warn_on_other_numerics(results_path: Path, earlier: Iterable[dict], current: set[str],
+                           stacklevel: int = 2) -> None:
+    """Warn when episodes already in a results file were computed on other arithmetic
+    than the backend(s) computing the rest: the two parts may take different
+    trajectories than one uninterrupted run would."""
+    if not current:
+        return
+    counts = Counter(r.get("numerics", "unrecorded") for r in earlier)
+    other = {path: count for path, count in counts.items() if path not in current}
+    if other:
+        listed = ", ".join(f"{count} on {path}" for path, count in sorted(other.items()))
+        running = ", ".join(sorted(current))
+        warnings.warn(f"{results_path}: resuming a run whose finished episodes were computed with other "
+                      f"numerics ({listed}) on a backend running {running}; the rest may take different "
+                      "trajectories than one uninterrupted run would", RuntimeWarning, stacklevel=stacklevel)
 
 
 class EvalRunner:
@@ -184,18 +201,9 @@ class EvalRunner:
             self.on_episode(record)
 
     def _check_numerics(self, done: dict[str, dict]) -> None:
-        """Warn when the episodes already in the results file were computed on other
-        arithmetic than the backend that will compute the rest."""
         current = getattr(self.navigator.backend, "numerics", None)
-        if not current:
-            return
-        earlier = Counter(r.get("numerics", "unrecorded") for r in done.values())
-        other = {path: count for path, count in earlier.items() if path != current}
-        if other:
-            listed = ", ".join(f"{count} on {path}" for path, count in sorted(other.items()))
-            warnings.warn(f"{self.results_path}: resuming a run whose finished episodes were computed with other "
-                          f"numerics ({listed}) on a backend running {current}; the rest may take different "
-                          "trajectories than one uninterrupted run would", RuntimeWarning, stacklevel=3)
+        if current:
+            warn_on_other_numerics(self.results_path, done.values(), {current}, stacklevel=4)
 
     def finalize(self) -> dict:
         """Write submission.json and metrics.json from everything in results.jsonl."""
