@@ -104,6 +104,14 @@ def test_ablation_table_and_report(line_world, tmp_path):
     for mode in ("greedy", "vote", "dual", "dual-ev"):
         assert f"<th>{mode}</th>" in page
     assert '"candidates"' in page  # the embedded traces
+    # the decisions on the reference path, in the table and on the page
+    for row in rows:
+        o = row["on_reference_path"]
+        assert o["decisions"] > 0 and f"- {row['mode']}: the expert's action in {o['chose_expert']:.1f}% of" in table
+        assert (o["verified"] > 0) == (row["mode"] != "greedy")  # greedy samples once: nothing to choose between
+    vote = rows[1]["on_reference_path"]  # vote executes the most-voted candidate by definition
+    assert vote["verified_overrode_vote"] == 0 and vote["verified_chose_expert"] == vote["verified_top_voted_expert"]
+    assert "Decisions on the reference path" in page and "most-voted is expert" in page
 
 
 def test_report_command_errors_clearly(tmp_path):

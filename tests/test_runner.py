@@ -94,3 +94,39 @@ def test_runs_record_their_numerics_and_a_resume_on_other_arithmetic_warns(line_
         assert _runner(line_world, tmp_path / "run", backend=second).run().new_episodes == 0
     plain = _runner(line_world, tmp_path / "plain").run().metrics
     assert plain["numerics"] == {"unrecorded": 6}
+
+
+def _step(viewpoint, targets, choice, candidates=(), verified=False):
+    return {"viewpoint": viewpoint, "targets": targets, "choice": choice, "verified": verified,
+            "candidates": [{"letter": letter, "votes": votes} for letter, votes in candidates]}
+
+
+def test_decisions_on_the_reference_path_score_the_choice_and_the_vote_it_overrode():
+    from dvvln.env.datasets import Episode
+    from dvvln.eval.runner import decisions_on_reference_path
+
+    episode = Episode("7_0", "r2r", "scanA", "A", 0.0, "Go to D.", ["A", "B", "C", "D"], "7", "D")
+    steps = [
+        _step("A", {"A": None, "B": "B", "C": "E"}, "B"),                                 # expert, unverified
+        _step("B", {"A": None, "C": "E", "D": "C"}, "D", [("C", 3), ("D", 1)], True),     # overrides a wrong vote
+        _step("C", {"A": None, "B": "D", "C": "B"}, "C", [("B", 2), ("C", 2)], True),     # overrides the right one (tie: earliest)
+        _step("E", {"A": None, "B": "B"}, "B"),                                           # off the path: not counted
+        _step("D", {"A": None, "B": "C"}, "A"),                                           # stop at the path's end: expert
+        {"viewpoint": "A", "choice": "B", "verified": False, "candidates": []},           # a trace without targets
+    ]
+    summary = decisions_on_reference_path([episode], {"7_0": {"steps": steps}})
+    assert summary == {"decisions": 4, "chose_expert": 75.0, "verified": 2, "verified_chose_expert": 50.0,
+                       "verified_top_voted_expert": 50.0, "verified_overrode_vote": 2}
+    assert decisions_on_reference_path([episode], {"7_0": {"steps": steps[3:4]}})["chose_expert"] is None
+
+
+def test_a_run_reports_its_decisions_on_the_reference_path(line_world, tmp_path):
+    metrics = _runner(line_world, tmp_path / "out").run().metrics
+    on_path = metrics["on_reference_path"]
+    records = read_results(tmp_path / "out" / "results.jsonl").values()
+    first_steps = [r["steps"][0] for r in records]  # every episode starts on its path
+    assert all(set(s["targets"]) == {o.split(".")[0] for o in s["options"]} for s in first_steps)
+    assert on_path["decisions"] >= len(first_steps) and 0.0 <= on_path["chose_expert"] <= 100.0
+    paths = {"7": ["A", "B", "C", "D"], "8": ["E", "B", "A"]}  # by path id, the line world's two paths
+    assert on_path["verified"] == sum(s["verified"] for r in records for s in r["steps"]
+                                      if s["viewpoint"] in paths[r["episode_id"].split("_")[0]])

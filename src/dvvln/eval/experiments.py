@@ -43,6 +43,7 @@ def _row(name: str, metrics: dict, greedy: Optional[dict]) -> dict:
         row[f"{key}_CI"] = metrics.get("CI", {}).get(key)
     cost = metrics.get("cost_per_decision")
     row["cost_per_decision"] = cost
+    row["on_reference_path"] = metrics.get("on_reference_path")
     if cost and greedy and greedy.get("cost_per_decision"):
         base = greedy["cost_per_decision"]
         row["relative_cost"] = {
@@ -133,7 +134,19 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
         for key, (value, low, high) in sorted((r.get("paired") or {}).items()):
             margins.append(f"- {r['mode']} {key.replace('SR_minus_', 'SR - ')}: {value:+.1f} [{low:+.1f}, {high:+.1f}] "
                            "points (paired bootstrap over the same episodes)")
-    return header + "\n".join(lines) + "\n" + ("\n" + "\n".join(margins) + "\n" if margins else "")
+    on_path = []
+    for r in rows:
+        o = r.get("on_reference_path") or {}
+        if not o.get("decisions"):
+            continue
+        line = f"- {r['mode']}: the expert's action in {o['chose_expert']:.1f}% of {o['decisions']} decisions on the reference path"
+        if o.get("verified"):
+            line += (f"; of {o['verified']} verified ones {o['verified_chose_expert']:.1f}% against "
+                     f"{o['verified_top_voted_expert']:.1f}% for the most-voted candidate "
+                     f"({o['verified_overrode_vote']} overrode the vote)")
+        on_path.append(line)
+    return (header + "\n".join(lines) + "\n" + ("\n" + "\n".join(margins) + "\n" if margins else "")
+            + ("\n" + "\n".join(on_path) + "\n" if on_path else ""))
 
 
 def sweep(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path,

@@ -80,6 +80,27 @@ def _metrics_table(metrics: dict[str, dict]) -> str:
             f"<th>verified / agreed / fallback</th><th>cost per decision</th></tr>{''.join(rows)}</table>")
 
 
+def _on_path_table(metrics: dict[str, dict]) -> str:
+    """The run's own decisions wherever it stood on the reference path: does verification
+    pick the expert's action more often than the vote it overrides?"""
+    def pct(value) -> str:
+        return "-" if value is None else f"{value:.1f}%"
+
+    rows = []
+    for name, m in metrics.items():
+        o = m.get("on_reference_path")
+        if not o or not o.get("decisions"):
+            continue
+        rows.append(f"<tr><th>{html.escape(name)}</th><td>{o['decisions']}</td><td>{pct(o['chose_expert'])}</td>"
+                    f"<td>{o['verified']}</td><td>{pct(o['verified_chose_expert'])}</td>"
+                    f"<td>{pct(o['verified_top_voted_expert'])}</td><td>{o['verified_overrode_vote']}</td></tr>")
+    if not rows:
+        return ""
+    return ("<h2>Decisions on the reference path</h2><table><tr><th>run</th><th>decisions</th><th>expert's action</th>"
+            "<th>verified</th><th>verified: chosen is expert's</th><th>verified: most-voted is expert's</th>"
+            f"<th>overrode the vote</th></tr>{''.join(rows)}</table>")
+
+
 VIEWER_JS = """
 const DATA = JSON.parse(document.getElementById('trace-data').textContent);
 const runSel = document.getElementById('run'), epSel = document.getElementById('episode'), view = document.getElementById('trace');
@@ -125,7 +146,7 @@ def build_report(folder: Path, out: Optional[Path] = None, max_episodes: int = 2
         f"<p>Source: <code>{html.escape(str(folder))}</code>. Backend: <code>{html.escape(str(first.get('backend')))}</code>. "
         f"Dataset {html.escape(str(config.get('dataset')))} / {html.escape(str(config.get('split')))}; "
         f"K={config.get('K')} P={config.get('P')} R={config.get('R')} seed={config.get('seed')}.</p>",
-        "<h2>Metrics (95% bootstrap intervals)</h2>", _metrics_table(metrics),
+        "<h2>Metrics (95% bootstrap intervals)</h2>", _metrics_table(metrics), _on_path_table(metrics),
         "<h2>Plots</h2>", "".join(f'<img src="data:image/png;base64,{img}">' for img in images),
         "<h2>Trace viewer</h2><p>Run <select id='run'></select> Episode <select id='episode'></select></p><div id='trace'></div>",
         # JSON inside a script tag: neutralise any closing tag in the data

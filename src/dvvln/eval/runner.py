@@ -82,6 +82,47 @@ class RunSummary:
     resumed_episodes: int
 
 
+def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dict]) -> dict:
+    """How often a run's own decisions took the expert's action, wherever the agent stood
+    on its reference path (the expert's action there: the path's next viewpoint, or stop
+    at its end). For verified decisions it also says how often the most-voted candidate
+    (what ``vote`` would have executed) was the expert's, so a verifier that overrides
+    the vote can be judged on the trajectories it produced, not only teacher-forced.
+    Steps recorded before traces carried option targets are not counted."""
+    counts = Counter()
+    for episode in episodes:
+        path = episode.reference_path
+        index = {viewpoint: i for i, viewpoint in enumerate(path)}
+        for step in done[episode.episode_id]["steps"]:
+            targets = step.get("targets")
+            position = index.get(step["viewpoint"])
+            if targets is None or position is None:
+                continue
+            expert = path[position + 1] if position + 1 < len(path) else None
+            chose = step["choice"] in targets and targets[step["choice"]] == expert
+            counts["decisions"] += 1
+            counts["chose_expert"] += chose
+            if step["verified"] and step["candidates"]:
+                top = max(range(len(step["candidates"])), key=lambda i: (step["candidates"][i]["votes"], -i))
+                top_letter = step["candidates"][top]["letter"]
+                counts["verified"] += 1
+                counts["verified_chose_expert"] += chose
+                counts["verified_top_voted_expert"] += top_letter in targets and targets[top_letter] == expert
+                counts["verified_overrode_vote"] += top_letter != step["choice"]
+
+    def rate(part: str, whole: str) -> Optional[float]:
+        return round(100.0 * counts[part] / counts[whole], 2) if counts[whole] else None
+
+    return {
+        "decisions": counts["decisions"],
+        "chose_expert": rate("chose_expert", "decisions"),
+        "verified": counts["verified"],
+        "verified_chose_expert": rate("verified_chose_expert", "verified"),
+        "verified_top_voted_expert": rate("verified_top_voted_expert", "verified"),
+        "verified_overrode_vote": counts["verified_overrode_vote"],
+    }
+
+
 def warn_on_other_numerics(results_path: Path, earlier: Iterable[dict], current: set[str],
                            stacklevel: int = 2) -> None:
     """Warn when episodes already in a results file were computed on other arithmetic
@@ -233,6 +274,7 @@ class EvalRunner:
             "wall_seconds_this_process": round(self.seconds, 3),
             "config": self.config,
             "numerics": dict(Counter(done[e.episode_id].get("numerics", "unrecorded") for e in self.episodes)),
+            "on_reference_path": decisions_on_reference_path(self.episodes, done),
         })
         # cost per decision from the per-episode records, so a resumed run still reports it
         costed = [done[e.episode_id] for e in self.episodes if "cost" in done[e.episode_id]]
