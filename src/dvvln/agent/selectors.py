@@ -64,6 +64,11 @@ class GreedySelector:
         return [0 for _ in items]
 
 
+def most_voted(votes: Sequence[int]) -> int:
+    """The index ``vote`` executes: most votes, ties to the earliest-decoded candidate."""
+    return max(range(len(votes)), key=lambda i: (votes[i], -i))
+
+
 class VoteSelector:
     name = "vote"
 
@@ -73,7 +78,7 @@ class VoteSelector:
         self.verifiers: list = []
 
     def choose(self, backend, items, seed):
-        return [max(range(len(c)), key=lambda i: (c[i].votes, -i)) for _, c in items]
+        return [most_voted([candidate.votes for candidate in c]) for _, c in items]
 
 
 class VerifiedSelector:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
 from dvvln.agent.navigator import Navigator
+from dvvln.agent.selectors import most_voted
 from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
@@ -102,13 +103,13 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
             chose = step["choice"] in targets and targets[step["choice"]] == expert
             counts["decisions"] += 1
             counts["chose_expert"] += chose
-            if step["verified"] and step["candidates"]:
-                top = max(range(len(step["candidates"])), key=lambda i: (step["candidates"][i]["votes"], -i))
-                top_letter = step["candidates"][top]["letter"]
+            candidates = step["candidates"]
+            if step["verified"] and candidates:
+                top = candidates[most_voted([c["votes"] for c in candidates])]["letter"]
                 counts["verified"] += 1
                 counts["verified_chose_expert"] += chose
-                counts["verified_top_voted_expert"] += top_letter in targets and targets[top_letter] == expert
-                counts["verified_overrode_vote"] += top_letter != step["choice"]
+                counts["verified_top_voted_expert"] += top in targets and targets[top] == expert
+                counts["verified_overrode_vote"] += top != step["choice"]
 
     def rate(part: str, whole: str) -> Optional[float]:
         return round(100.0 * counts[part] / counts[whole], 2) if counts[whole] else None
@@ -241,11 +242,6 @@ class EvalRunner:
         if self.on_episode is not None:
             self.on_episode(record)
 
-    def _check_numerics(self, done: dict[str, dict]) -> None:
-        current = getattr(self.navigator.backend, "numerics", None)
-        if current:
-            warn_on_other_numerics(self.results_path, done.values(), {current}, stacklevel=4)
-
     def finalize(self) -> dict:
         """Write submission.json and metrics.json from everything in results.jsonl."""
         done = read_results(self.results_path)
@@ -290,7 +286,8 @@ class EvalRunner:
         done = read_results(self.results_path)
         pending = self.pending(done)
         resumed = len(self.episodes) - len(pending)
-        if pending and resumed:
-            self._check_numerics(done)
+        current = getattr(self.navigator.backend, "numerics", None)
+        if pending and resumed and current:
+            warn_on_other_numerics(self.results_path, done.values(), {current}, stacklevel=3)
         new = self.run_episodes(pending)
         return RunSummary(self.finalize(), new, resumed)
