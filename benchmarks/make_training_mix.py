@@ -2,6 +2,11 @@
 use all of them): N cot, N tfv, N mev records, shuffled; plus a validation mix.
 
     python benchmarks/make_training_mix.py --train T.jsonl --val V.jsonl --out PREFIX --cot 2400 --tfv 1200 --mev 600
+
+``--exclude`` leaves out records already trained on (earlier mixes), so a continuation
+sees new instructions; ``--first-step-share`` sets the share of cot records taken at an
+episode's first step, where a wrong move loses most episodes (by default the share is
+whatever the seeded sample gives, about the label file's own 17% on R2R).
 """
 
 from __future__ import annotations
@@ -9,6 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import random
+
+
+def record_key(line: str) -> tuple:
+    record = json.loads(line)
+    return (record["task"], record.get("episode_id"), record.get("step"), record["prompt"], record["target"])
 
 
 def main() -> None:
@@ -20,18 +30,34 @@ def main() -> None:
     parser.add_argument("--tfv", type=int, default=1200)
     parser.add_argument("--mev", type=int, default=600)
     parser.add_argument("--val-records", "--val-n", dest="val_n", type=int, default=300)
+    parser.add_argument("--exclude", nargs="*", default=[], help="mix files whose records are left out")
+    parser.add_argument("--first-step-share", type=float, default=None,
+                        help="share of the cot records drawn from episodes' first steps (0-1)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.first_step_share is not None and not 0.0 <= args.first_step_share <= 1.0:
+        parser.error("--first-step-share must lie in [0, 1]")
+    excluded = set()
+    for path in args.exclude:
+        with open(path) as handle:
+            excluded.update(record_key(line) for line in handle)
     by_task: dict[str, list[str]] = {"cot": [], "tfv": [], "mev": []}
     with open(args.train) as handle:
         for line in handle:
             task = json.loads(line)["task"]
-            if task in by_task:
+            if task in by_task and (not excluded or record_key(line) not in excluded):
                 by_task[task].append(line)
     rng = random.Random(args.seed)
     mix: list[str] = []
     for task, count in (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev)):
-        mix += rng.sample(by_task[task], min(count, len(by_task[task])))
+        pool = by_task[task]
+        if task == "cot" and args.first_step_share is not None:
+            first = [line for line in pool if json.loads(line).get("step") == 0]
+            later = [line for line in pool if json.loads(line).get("step") != 0]
+            n_first = min(len(first), round(count * args.first_step_share))
+            mix += rng.sample(first, n_first) + rng.sample(later, min(count - n_first, len(later)))
+        else:
+            mix += rng.sample(pool, min(count, len(pool)))
     rng.shuffle(mix)
     with open(f"{args.out}_train_mix.jsonl", "w") as handle:
         handle.writelines(mix)
@@ -39,7 +65,7 @@ def main() -> None:
     rng.shuffle(val)
     with open(f"{args.out}_val_mix.jsonl", "w") as handle:
         handle.writelines(val[: args.val_n])
-    print(f"{len(mix)} training records, {min(len(val), args.val_n)} validation records")
+    print(f"{len(mix)} training records ({len(excluded)} excluded keys), {min(len(val), args.val_n)} validation records")
 
 
 if __name__ == "__main__":
