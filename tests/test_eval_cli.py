@@ -109,9 +109,13 @@ def test_ablation_table_and_report(line_world, tmp_path):
         o = row["on_reference_path"]
         assert o["decisions"] > 0 and f"- {row['mode']}: the expert's action in {o['chose_expert']:.1f}% of" in table
         assert (o["verified"] > 0) == (row["mode"] != "greedy")  # greedy samples once: nothing to choose between
+        assert sum(b["decisions"] for b in o["by_path_position"].values()) == o["decisions"]
+        first = o["by_path_position"]["0"]  # every episode decides once at its start
+        assert f"0: {first['chose_expert']:.0f}% of {first['decisions']}" in table
     vote = rows[1]["on_reference_path"]  # vote executes the most-voted candidate by definition
     assert vote["verified_overrode_vote"] == 0 and vote["verified_chose_expert"] == vote["verified_top_voted_expert"]
     assert "Decisions on the reference path" in page and "most-voted is expert" in page
+    assert "by position on the path</th>" in page
 
 
 def test_report_command_errors_clearly(tmp_path):

@@ -116,8 +116,18 @@ def test_decisions_on_the_reference_path_score_the_choice_and_the_vote_it_overro
     ]
     summary = decisions_on_reference_path([episode], {"7_0": {"steps": steps}})
     assert summary == {"decisions": 4, "chose_expert": 75.0, "verified": 2, "verified_chose_expert": 50.0,
-                       "verified_top_voted_expert": 50.0, "verified_overrode_vote": 2}
-    assert decisions_on_reference_path([episode], {"7_0": {"steps": steps[3:4]}})["chose_expert"] is None
+                       "verified_top_voted_expert": 50.0, "verified_overrode_vote": 2,
+                       "by_path_position": {"0": {"decisions": 1, "chose_expert": 100.0},
+                                            "1": {"decisions": 1, "chose_expert": 100.0},
+                                            "2": {"decisions": 1, "chose_expert": 0.0},
+                                            "3": {"decisions": 1, "chose_expert": 100.0}}}
+    off_path = decisions_on_reference_path([episode], {"7_0": {"steps": steps[3:4]}})
+    assert off_path["chose_expert"] is None and off_path["by_path_position"] == {}
+    long_path = Episode("9_0", "r2r", "scanA", "P0", 0.0, "Go on.", [f"P{i}" for i in range(8)], "9", "P7")
+    far = [_step(f"P{i}", {"A": None, "B": f"P{i + 1}"}, "B" if i < 6 else "A") for i in range(8)]
+    pooled = decisions_on_reference_path([long_path], {"9_0": {"steps": far}})["by_path_position"]
+    assert list(pooled) == ["0", "1", "2", "3", "4", "5+"]
+    assert pooled["5+"] == {"decisions": 3, "chose_expert": 66.67}
 
 
 def test_a_run_reports_its_decisions_on_the_reference_path(line_world, tmp_path):

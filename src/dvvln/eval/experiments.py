@@ -144,6 +144,9 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
             line += (f"; of {o['verified']} verified ones {o['verified_chose_expert']:.1f}% against "
                      f"{o['verified_top_voted_expert']:.1f}% for the most-voted candidate "
                      f"({o['verified_overrode_vote']} overrode the vote)")
+        if o.get("by_path_position"):
+            line += "; by position on the path: " + ", ".join(
+                f"{key}: {b['chose_expert']:.0f}% of {b['decisions']}" for key, b in o["by_path_position"].items())
         on_path.append(line)
     return (header + "\n".join(lines) + "\n" + ("\n" + "\n".join(margins) + "\n" if margins else "")
             + ("\n" + "\n".join(on_path) + "\n" if on_path else ""))

@@ -86,6 +86,9 @@ def _on_path_table(metrics: dict[str, dict]) -> str:
     def pct(value) -> str:
         return "-" if value is None else f"{value:.1f}%"
 
+    def by_position(buckets: dict) -> str:
+        return ", ".join(f"{key}: {pct(b['chose_expert'])} of {b['decisions']}" for key, b in buckets.items()) or "-"
+
     rows = []
     for name, m in metrics.items():
         o = m.get("on_reference_path")
@@ -93,12 +96,13 @@ def _on_path_table(metrics: dict[str, dict]) -> str:
             continue
         rows.append(f"<tr><th>{html.escape(name)}</th><td>{o['decisions']}</td><td>{pct(o['chose_expert'])}</td>"
                     f"<td>{o['verified']}</td><td>{pct(o['verified_chose_expert'])}</td>"
-                    f"<td>{pct(o['verified_top_voted_expert'])}</td><td>{o['verified_overrode_vote']}</td></tr>")
+                    f"<td>{pct(o['verified_top_voted_expert'])}</td><td>{o['verified_overrode_vote']}</td>"
+                    f"<td>{html.escape(by_position(o.get('by_path_position') or {}))}</td></tr>")
     if not rows:
         return ""
     return ("<h2>Decisions on the reference path</h2><table><tr><th>run</th><th>decisions</th><th>expert's action</th>"
             "<th>verified</th><th>verified: chosen is expert's</th><th>verified: most-voted is expert's</th>"
-            f"<th>overrode the vote</th></tr>{''.join(rows)}</table>")
+            f"<th>overrode the vote</th><th>expert's action by position on the path</th></tr>{''.join(rows)}</table>")
 
 
 VIEWER_JS = """

@@ -83,14 +83,21 @@ class RunSummary:
     resumed_episodes: int
 
 
+LAST_PATH_POSITION = 5
+"""Positions on the reference path from here on are pooled in ``by_path_position``."""
+
+
 def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dict]) -> dict:
     """How often a run's own decisions took the expert's action, wherever the agent stood
     on its reference path (the expert's action there: the path's next viewpoint, or stop
     at its end). For verified decisions it also says how often the most-voted candidate
     (what ``vote`` would have executed) was the expert's, so a verifier that overrides
     the vote can be judged on the trajectories it produced, not only teacher-forced.
-    Steps recorded before traces carried option targets are not counted."""
+    ``by_path_position`` splits the share by how far along the path the agent stood
+    (0: the start, where one wrong first move loses most R2R episodes; the last key
+    pools the rest). Steps recorded before traces carried option targets are not counted."""
     counts = Counter()
+    by_position: dict[str, Counter] = {}
     for episode in episodes:
         path = episode.reference_path
         index = {viewpoint: i for i, viewpoint in enumerate(path)}
@@ -103,6 +110,8 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
             chose = step["choice"] in targets and targets[step["choice"]] == expert
             counts["decisions"] += 1
             counts["chose_expert"] += chose
+            bucket = str(position) if position < LAST_PATH_POSITION else f"{LAST_PATH_POSITION}+"
+            by_position.setdefault(bucket, Counter()).update(decisions=1, chose_expert=int(chose))
             candidates = step["candidates"]
             if step["verified"] and candidates:
                 top = candidates[most_voted([c["votes"] for c in candidates])]["letter"]
@@ -121,6 +130,10 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
         "verified_chose_expert": rate("verified_chose_expert", "verified"),
         "verified_top_voted_expert": rate("verified_top_voted_expert", "verified"),
         "verified_overrode_vote": counts["verified_overrode_vote"],
+        "by_path_position": {
+            key: {"decisions": c["decisions"], "chose_expert": round(100.0 * c["chose_expert"] / c["decisions"], 2)}
+            for key, c in sorted(by_position.items(), key=lambda item: int(item[0].rstrip("+")))
+        },
     }
 
 
