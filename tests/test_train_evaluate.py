@@ -53,6 +53,22 @@ def test_bias_tuning_teaches_a_tiny_model_the_action_format(tmp_path: Path):
     assert before["accuracy"] < 0.5
 
 
+def test_step_accuracy_reports_first_steps_apart():
+    from dvvln.llm.scripted import ScriptedBackend
+
+    backend = ScriptedBackend.from_rules([("History: none", " Action: C."), ("", " Action: B.")])
+    directions = ["stop", "go forward", "go back"]
+    records = [{"task": "cot", "episode_id": "1", "step": step, "gt_letter": gt, "n_options": 3,
+                "directions": directions, "prompt": f"Observation: [...] History: {history}.\nOutput:"}
+               for step, gt, history in [(0, "C", "none"), (1, "B", "Step 1. go back"), (2, "A", "Step 2. go forward"),
+                                         (0, "B", "none")]]
+    report = step_accuracy(backend, records)
+    assert report["accuracy"] == 0.5 and report["first_steps"] == 2
+    assert report["first_step_accuracy"] == 0.5  # C right on the first record, wrong on the last
+    assert report["first_step_forward"] == 0.5  # the forward rule takes B at both first steps
+    assert step_accuracy(backend, records[1:3])["first_step_accuracy"] is None
+
+
 def test_tfv_pair_ranking_counts_ordered_pairs_per_step_and_ties_as_half():
     records = [
         {"episode_id": "1", "step": 0, "label": True}, {"episode_id": "1", "step": 0, "label": False},

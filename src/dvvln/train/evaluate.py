@@ -48,7 +48,9 @@ def step_accuracy(
     max_new_tokens: int = 40,
     batch_size: int = 32,
 ) -> dict:
-    """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``)."""
+    """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``),
+    also on episodes' first steps alone: on R2R the first move decides most episodes and
+    is the one the go-forward rule gets least often right."""
     usable = [r for r in records if r.get("task") in ("cot", "act") and r.get("gt_letter")]
     if not usable:
         raise ValueError("no cot/act records with gt_letter to evaluate")
@@ -59,8 +61,8 @@ def step_accuracy(
                                  max_new_tokens=max_new_tokens, stop=("\n",))
         outputs.extend(t[0] if t else "" for t in texts)
     correct = parsed = stop_total = stop_correct = 0
-    for record, text in zip(usable, outputs):
-        letter = parse_action(text)
+    letters = [parse_action(text) for text in outputs]
+    for record, letter in zip(usable, letters):
         parsed += letter is not None
         correct += letter == record["gt_letter"]
         if record["gt_letter"] == "A":
@@ -69,6 +71,7 @@ def step_accuracy(
     n = len(usable)
     chance = sum(1.0 / max(1, int(r.get("n_options", 1))) for r in usable) / n
     forward = sum(forward_rule(r) == r["gt_letter"] for r in usable) / n
+    first = [(r, letter) for r, letter in zip(usable, letters) if r.get("step") == 0]
     return {
         "steps": n,
         "accuracy": correct / n,
@@ -76,6 +79,9 @@ def step_accuracy(
         "stop_recall": stop_correct / stop_total if stop_total else None,
         "chance": chance,
         "forward_with_oracle_stop": forward,
+        "first_steps": len(first),
+        "first_step_accuracy": sum(letter == r["gt_letter"] for r, letter in first) / len(first) if first else None,
+        "first_step_forward": sum(forward_rule(r) == r["gt_letter"] for r, _ in first) / len(first) if first else None,
         "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
                      for r, t in list(zip(usable, outputs))[:5]],
     }
