@@ -16,8 +16,7 @@ import json
 import random
 
 
-def record_key(line: str) -> tuple:
-    record = json.loads(line)
+def record_key(record: dict) -> tuple:
     return (record["task"], record.get("episode_id"), record.get("step"), record["prompt"], record["target"])
 
 
@@ -40,22 +39,25 @@ def main() -> None:
     excluded = set()
     for path in args.exclude:
         with open(path) as handle:
-            excluded.update(record_key(line) for line in handle)
+            excluded.update(record_key(json.loads(line)) for line in handle)
     by_task: dict[str, list[str]] = {"cot": [], "tfv": [], "mev": []}
+    first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
+    later_cot: list[str] = []
     with open(args.train) as handle:
         for line in handle:
-            task = json.loads(line)["task"]
-            if task in by_task and (not excluded or record_key(line) not in excluded):
+            record = json.loads(line)
+            task = record["task"]
+            if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)
+                if task == "cot":
+                    (first_step_cot if record.get("step") == 0 else later_cot).append(line)
     rng = random.Random(args.seed)
     mix: list[str] = []
     for task, count in (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev)):
         pool = by_task[task]
         if task == "cot" and args.first_step_share is not None:
-            first = [line for line in pool if json.loads(line).get("step") == 0]
-            later = [line for line in pool if json.loads(line).get("step") != 0]
-            n_first = min(len(first), round(count * args.first_step_share))
-            mix += rng.sample(first, n_first) + rng.sample(later, min(count - n_first, len(later)))
+            n_first = min(len(first_step_cot), round(count * args.first_step_share))
+            mix += rng.sample(first_step_cot, n_first) + rng.sample(later_cot, min(count - n_first, len(later_cot)))
         else:
             mix += rng.sample(pool, min(count, len(pool)))
     rng.shuffle(mix)
