@@ -73,3 +73,22 @@ def test_heuristic_goes_forward_and_stops(line_world):
     assert [p[0] for p in trajectories["7_0"]] == ["A", "B", "C"]
     # from E facing west (4.71 rad): B is ahead, then A/C are left/right; it prefers the smaller turn
     assert [p[0] for p in trajectories["8_0"]][:2] == ["E", "B"]
+
+
+def test_avoid_revisits_drops_options_back_and_keeps_letters_gapless(line_world):
+    graphs = GraphStore(line_world / "matterport" / "connectivity")
+    episodes = load_episodes(line_world, "r2r", "val_seen")[:1]
+    observer = ObservationBuilder(NavGPTCaptions(line_world))
+    env = NavEnv(episodes, graphs, observer, avoid_revisits=True)
+    plain = NavEnv(episodes, graphs, ObservationBuilder(NavGPTCaptions(line_world)))
+    for e in (env, plain):
+        e.step({0: "B"})  # A -> B
+    assert {o.viewpoint for o in plain.observe(0).options} == {None, "A", "C", "E"}
+    obs = env.observe(0)
+    assert {o.viewpoint for o in obs.options} == {None, "C", "E"}
+    assert obs.letters == ["A", "B", "C"]
+    assert observer.counts["excluded_options"] == 1
+    env.step({0: obs.option_for_viewpoint("E").letter})  # B -> E, a dead end: only B is next to it
+    dead_end = env.observe(0)
+    assert [o.viewpoint for o in dead_end.options] == [None, "B"]  # all kept rather than stop alone
+    assert observer.counts["exclusion_kept_all"] == 1 and observer.counts["excluded_options"] == 1

@@ -35,6 +35,7 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["episodes"] == 1 and metrics["decisions"] >= 1
     assert metrics["usage_this_process"]["calls"] >= 1
+    assert metrics["config"]["avoid_revisits"] is False
     submission = json.loads((out / "submission.json").read_text())
     assert [s["instr_id"] for s in submission] == ["7_0"]
     # same seed, fresh directory: identical sampled texts and trajectories
@@ -61,6 +62,9 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     forced = [str(tmp_path / "bf16") if a == str(out) else a for a in args] + ["--autocast", "on"]
     assert CliRunner().invoke(app, forced).exit_code == 0
     assert json.loads((tmp_path / "bf16" / "metrics.json").read_text())["numerics"] == {bf16: 1}
+    avoiding = [str(tmp_path / "avoid") if a == str(out) else a for a in args] + ["--avoid-revisits"]
+    assert CliRunner().invoke(app, avoiding).exit_code == 0
+    assert json.loads((tmp_path / "avoid" / "metrics.json").read_text())["config"]["avoid_revisits"] is True
     served = CliRunner().invoke(app, args[:-2] + ["--backend", "openai", "--autocast", "off"])
     assert served.exit_code == 2 and "--autocast applies to --backend hf" in served.output
 

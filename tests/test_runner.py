@@ -11,13 +11,13 @@ from dvvln.eval.runner import EvalRunner, read_results
 from tests.runner_helpers import rule_backend
 
 
-def _runner(root, out, backend=None, on_episode=None, batch=None):
+def _runner(root, out, backend=None, on_episode=None, batch=None, selector="dual", avoid_revisits=False):
     graphs = GraphStore(root / "matterport" / "connectivity")
     episodes = load_episodes(root, "r2r", "val_seen")
     backend = backend or rule_backend()
-    navigator = Navigator(backend, make_selector("dual", K=4, P=2, R=1), config=NavigatorConfig(seed=5))
+    navigator = Navigator(backend, make_selector(selector, K=4, P=2, R=1), config=NavigatorConfig(seed=5))
     return EvalRunner(episodes, graphs, ObservationBuilder(NavGPTCaptions(root)), navigator, out,
-                      on_episode=on_episode, batch_episodes=batch)
+                      on_episode=on_episode, batch_episodes=batch, avoid_revisits=avoid_revisits)
 
 
 class Killed(Exception):
@@ -140,3 +140,24 @@ def test_a_run_reports_its_decisions_on_the_reference_path(line_world, tmp_path)
     paths = {"7": ["A", "B", "C", "D"], "8": ["E", "B", "A"]}  # by path id, the line world's two paths
     assert on_path["verified"] == sum(s["verified"] for r in records for s in r["steps"]
                                       if s["viewpoint"] in paths[r["episode_id"].split("_")[0]])
+
+
+def test_avoid_revisits_leaves_out_visited_viewpoints_unless_nothing_else_is_left(line_world, tmp_path):
+    plain = _runner(line_world, tmp_path / "plain", selector="vote").run()
+    _runner(line_world, tmp_path / "avoid", selector="vote", avoid_revisits=True).run()
+
+    def offered_revisits(path):
+        count = 0
+        for record in read_results(path / "results.jsonl").values():
+            visited = set()
+            for step in record["steps"]:
+                visited.add(step["viewpoint"])
+                targets = {t for t in step["targets"].values() if t is not None}
+                if targets & visited and not targets <= visited:
+                    count += 1
+        return count
+    assert offered_revisits(tmp_path / "plain") > 0  # the scripted agent does wander back
+    assert offered_revisits(tmp_path / "avoid") == 0
+    written = json.loads((tmp_path / "avoid" / "metrics.json").read_text())
+    assert written["observation_counts"]["excluded_options"] > 0
+    assert "excluded_options" not in plain.metrics["observation_counts"]

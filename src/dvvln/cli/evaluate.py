@@ -39,6 +39,9 @@ AutocastOpt = typer.Option(
     "auto", "--autocast", help="hf backend: bf16 autocast over fp32 weights, auto (on CPUs with native bf16), on or off; "
     "results differ between the two (metrics.json records the numerics)."
 )
+RevisitOpt = typer.Option(False, "--avoid-revisits/--allow-revisits",
+                          help="Leave out options back to viewpoints the episode already visited (not the paper's agent; "
+                               "counted as excluded_options in metrics.json).")
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
@@ -105,6 +108,7 @@ def eval_command(
     temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
     example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
+    avoid_revisits: bool = RevisitOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -113,7 +117,8 @@ def eval_command(
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
-                         entities=entities, in_context_example=example, max_new_tokens=max_new_tokens)
+                         entities=entities, in_context_example=example, max_new_tokens=max_new_tokens,
+                         avoid_revisits=avoid_revisits)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     if ray is not None:
@@ -139,7 +144,7 @@ def ablate_command(
     verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt,
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
-    autocast: str = AutocastOpt,
+    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt,
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
@@ -147,7 +152,8 @@ def ablate_command(
     options = _backend_options(backend, autocast)
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
-                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
+                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
+                         avoid_revisits=avoid_revisits)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
@@ -169,7 +175,7 @@ def sweep_command(
     ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4); empty skips the axis."),
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
-    autocast: str = AutocastOpt,
+    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt,
 ) -> None:
     """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
@@ -179,7 +185,8 @@ def sweep_command(
     options = _backend_options(backend, autocast)
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
-                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example)
+                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
+                         avoid_revisits=avoid_revisits)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)

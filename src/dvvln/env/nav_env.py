@@ -4,6 +4,11 @@ The agent faces where it moved (heading = direction of the last move, elevation
 levelled to 0). An episode ends when the agent chooses stop or when it has made
 ``max_steps - 1`` moves: the last of its ``max_steps`` decisions is a forced stop
 (15 for R2R/REVERIE, 20 for RxR).
+
+With ``avoid_revisits`` an observation leaves out the options that lead back to a
+viewpoint the episode has already stood on (unless only stop would remain). R2R's
+reference paths are shortest paths and never revisit, so a return is always a detour;
+the rule is off by default because the paper's agent sees every neighbour.
 """
 
 from __future__ import annotations
@@ -30,10 +35,12 @@ class EpisodeState:
 
 
 class NavEnv:
-    def __init__(self, episodes: Sequence[Episode], graphs: GraphStore, observer: ObservationBuilder):
+    def __init__(self, episodes: Sequence[Episode], graphs: GraphStore, observer: ObservationBuilder,
+                 avoid_revisits: bool = False):
         self.episodes = list(episodes)
         self.graphs = graphs
         self.observer = observer
+        self.avoid_revisits = avoid_revisits
         self.states: list[EpisodeState] = []
         self._observations: dict[int, Observation] = {}
         self.reset()
@@ -66,7 +73,8 @@ class NavEnv:
         cached = self._observations.get(index)
         if cached is None:
             state = self.states[index]
-            cached = self.observer.observe(self.graph(index), state.viewpoint, state.heading)
+            visited = {point[0] for point in state.trajectory} if self.avoid_revisits else ()
+            cached = self.observer.observe(self.graph(index), state.viewpoint, state.heading, exclude=visited)
             self._observations[index] = cached
         return cached
 

@@ -14,7 +14,7 @@ import string
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Protocol, Sequence
+from typing import Collection, Optional, Protocol, Sequence
 
 from dvvln.env import data_root as layout
 from dvvln.env.errors import DataFormatError
@@ -324,12 +324,23 @@ class ObservationBuilder:
         self.max_caption_words = max_caption_words
         self.counts: Counter = Counter()
 
-    def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True) -> Observation:
+    def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True,
+                exclude: Collection[str] = ()) -> Observation:
+        """``exclude``: viewpoints whose options are left out (the rest are lettered
+        without gaps), unless that would leave only stop; both cases are counted."""
         options = [Option(letter="A", viewpoint=None, direction="stop", caption="")]
         missing = 0
         if allow_moves:
+            neighbours = list(graph.neighbors(viewpoint))
+            if exclude:
+                kept = [n for n in neighbours if n not in exclude]
+                if kept:
+                    self.counts["excluded_options"] += len(neighbours) - len(kept)
+                    neighbours = kept
+                else:
+                    self.counts["exclusion_kept_all"] += 1
             moves = []
-            for neighbour in graph.neighbors(viewpoint):
+            for neighbour in neighbours:
                 absolute, elevation = graph.heading_elevation(viewpoint, neighbour)
                 relative = wrap_angle(absolute - heading)
                 moves.append((relative, neighbour, absolute, elevation))

@@ -204,7 +204,8 @@ class ShardWorker:
         todo = [by_id[i] for i in episode_ids if i not in existing]
         runner = _ShardRunner(todo, self.data.graphs, self.data.observer, self.navigator, self.out,
                               bbox=self.data.bbox, batch_episodes=self.settings.batch_episodes,
-                              config=self.settings.as_dict(), on_episode=on_record, results_file=path)
+                              config=self.settings.as_dict(), on_episode=on_record, results_file=path,
+                              avoid_revisits=self.settings.avoid_revisits)
         finished = runner.run_episodes(todo) if todo else 0
         return {
             "shard": self.shard,

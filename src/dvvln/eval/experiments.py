@@ -29,7 +29,8 @@ def run_one(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir
     try:
         navigator = make_navigator(backend, settings, extractor)
         runner = EvalRunner(data.episodes, data.graphs, data.observer, navigator, out_dir, bbox=data.bbox,
-                            batch_episodes=settings.batch_episodes, config=settings.as_dict())
+                            batch_episodes=settings.batch_episodes, config=settings.as_dict(),
+                            avoid_revisits=settings.avoid_revisits)
         return runner.run().metrics
     finally:
         saved.add(backend.usage)

@@ -166,6 +166,7 @@ class EvalRunner:
         batch_episodes: Optional[int] = None,
         config: Optional[dict] = None,
         on_episode: Optional[Callable[[dict], None]] = None,
+        avoid_revisits: bool = False,
     ):
         self.episodes = list(episodes)
         self.graphs = graphs
@@ -176,6 +177,7 @@ class EvalRunner:
         self.batch_episodes = batch_episodes
         self.config = dict(config or {})
         self.on_episode = on_episode
+        self.avoid_revisits = avoid_revisits
         self.counts: Counter = Counter()
         self.seconds = 0.0
 
@@ -199,7 +201,7 @@ class EvalRunner:
         return finished
 
     def _run_group(self, group: Sequence[Episode], sink) -> int:
-        env = NavEnv(group, self.graphs, self.observer)
+        env = NavEnv(group, self.graphs, self.observer, avoid_revisits=self.avoid_revisits)
         traces: list[list[dict]] = [[] for _ in group]
         costs: list[dict] = [dict.fromkeys(COST_KEYS, 0.0) for _ in group]
         usage = self.navigator.backend.usage

@@ -76,6 +76,8 @@ class EvalSettings:
     seed: int = 0
     batch_episodes: Optional[int] = None
     entities: str = "lexical"
+    #: leave out options back to visited viewpoints (NavEnv); off is the paper's agent
+    avoid_revisits: bool = False
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
