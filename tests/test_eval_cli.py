@@ -116,10 +116,12 @@ def test_ablation_table_and_report(line_world, tmp_path):
         assert sum(b["decisions"] for b in o["by_path_position"].values()) == o["decisions"]
         first = o["by_path_position"]["0"]  # every episode decides once at its start
         assert f"0: {first['chose_expert']:.0f}% of {first['decisions']}" in table
+        forward = o["forward_rule"]
+        assert f"{forward['forward_chose_expert']:.1f}% for the instruction-free forward rule" in table
     vote = rows[1]["on_reference_path"]  # vote executes the most-voted candidate by definition
     assert vote["verified_overrode_vote"] == 0 and vote["verified_chose_expert"] == vote["verified_top_voted_expert"]
     assert "Decisions on the reference path" in page and "most-voted is expert" in page
-    assert "by position on the path</th>" in page
+    assert "by position on the path</th>" in page and "agent vs forward rule</th>" in page
 
 
 def test_report_command_errors_clearly(tmp_path):

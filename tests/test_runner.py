@@ -96,9 +96,12 @@ def test_runs_record_their_numerics_and_a_resume_on_other_arithmetic_warns(line_
     assert plain["numerics"] == {"unrecorded": 6}
 
 
-def _step(viewpoint, targets, choice, candidates=(), verified=False):
-    return {"viewpoint": viewpoint, "targets": targets, "choice": choice, "verified": verified,
+def _step(viewpoint, targets, choice, candidates=(), verified=False, forward=None):
+    step = {"viewpoint": viewpoint, "targets": targets, "choice": choice, "verified": verified,
             "candidates": [{"letter": letter, "votes": votes} for letter, votes in candidates]}
+    if forward is not None:
+        step["forward"] = forward
+    return step
 
 
 def test_decisions_on_the_reference_path_score_the_choice_and_the_vote_it_overrode():
@@ -107,27 +110,30 @@ def test_decisions_on_the_reference_path_score_the_choice_and_the_vote_it_overro
 
     episode = Episode("7_0", "r2r", "scanA", "A", 0.0, "Go to D.", ["A", "B", "C", "D"], "7", "D")
     steps = [
-        _step("A", {"A": None, "B": "B", "C": "E"}, "B"),                                 # expert, unverified
-        _step("B", {"A": None, "C": "E", "D": "C"}, "D", [("C", 3), ("D", 1)], True),     # overrides a wrong vote
-        _step("C", {"A": None, "B": "D", "C": "B"}, "C", [("B", 2), ("C", 2)], True),     # overrides the right one (tie: earliest)
-        _step("E", {"A": None, "B": "B"}, "B"),                                           # off the path: not counted
-        _step("D", {"A": None, "B": "C"}, "A"),                                           # stop at the path's end: expert
+        _step("A", {"A": None, "B": "B", "C": "E"}, "B", forward="C"),                    # expert, unverified
+        _step("B", {"A": None, "C": "E", "D": "C"}, "D", [("C", 3), ("D", 1)], True, "D"),  # overrides a wrong vote
+        _step("C", {"A": None, "B": "D", "C": "B"}, "C", [("B", 2), ("C", 2)], True, "C"),  # overrides the right one (tie: earliest)
+        _step("E", {"A": None, "B": "B"}, "B", forward="B"),                              # off the path: not counted
+        _step("D", {"A": None, "B": "C"}, "A", forward="B"),                              # stop at the path's end: expert
         {"viewpoint": "A", "choice": "B", "verified": False, "candidates": []},           # a trace without targets
     ]
     summary = decisions_on_reference_path([episode], {"7_0": {"steps": steps}})
     assert summary == {"decisions": 4, "chose_expert": 75.0, "verified": 2, "verified_chose_expert": 50.0,
                        "verified_top_voted_expert": 50.0, "verified_overrode_vote": 2,
-                       "by_path_position": {"0": {"decisions": 1, "chose_expert": 100.0},
-                                            "1": {"decisions": 1, "chose_expert": 100.0},
-                                            "2": {"decisions": 1, "chose_expert": 0.0},
-                                            "3": {"decisions": 1, "chose_expert": 100.0}}}
+                       # where the expert moves (the stop at D is not compared), the forward rule's picks
+                       # lead to E, C and B: one of three is the expert's move, against the agent's two
+                       "forward_rule": {"decisions": 3, "agent_chose_expert": 66.67, "forward_chose_expert": 33.33},
+                       "by_path_position": {"0": {"decisions": 1, "chose_expert": 100.0, "forward_rule_expert": 0.0},
+                                            "1": {"decisions": 1, "chose_expert": 100.0, "forward_rule_expert": 100.0},
+                                            "2": {"decisions": 1, "chose_expert": 0.0, "forward_rule_expert": 0.0},
+                                            "3": {"decisions": 1, "chose_expert": 100.0, "forward_rule_expert": None}}}
     off_path = decisions_on_reference_path([episode], {"7_0": {"steps": steps[3:4]}})
     assert off_path["chose_expert"] is None and off_path["by_path_position"] == {}
     long_path = Episode("9_0", "r2r", "scanA", "P0", 0.0, "Go on.", [f"P{i}" for i in range(8)], "9", "P7")
     far = [_step(f"P{i}", {"A": None, "B": f"P{i + 1}"}, "B" if i < 6 else "A") for i in range(8)]
     pooled = decisions_on_reference_path([long_path], {"9_0": {"steps": far}})["by_path_position"]
     assert list(pooled) == ["0", "1", "2", "3", "4", "5+"]
-    assert pooled["5+"] == {"decisions": 3, "chose_expert": 66.67}
+    assert pooled["5+"] == {"decisions": 3, "chose_expert": 66.67, "forward_rule_expert": None}
 
 
 def test_a_run_reports_its_decisions_on_the_reference_path(line_world, tmp_path):
@@ -136,6 +142,8 @@ def test_a_run_reports_its_decisions_on_the_reference_path(line_world, tmp_path)
     records = read_results(tmp_path / "out" / "results.jsonl").values()
     first_steps = [r["steps"][0] for r in records]  # every episode starts on its path
     assert all(set(s["targets"]) == {o.split(".")[0] for o in s["options"]} for s in first_steps)
+    assert all(s["forward"] in s["targets"] and s["targets"][s["forward"]] is not None for s in first_steps)
+    assert on_path["forward_rule"]["decisions"] >= len(first_steps)
     assert on_path["decisions"] >= len(first_steps) and 0.0 <= on_path["chose_expert"] <= 100.0
     paths = {"7": ["A", "B", "C", "D"], "8": ["E", "B", "A"]}  # by path id, the line world's two paths
     assert on_path["verified"] == sum(s["verified"] for r in records for s in r["steps"]
@@ -161,3 +169,24 @@ def test_avoid_revisits_leaves_out_visited_viewpoints_unless_nothing_else_is_lef
     written = json.loads((tmp_path / "avoid" / "metrics.json").read_text())
     assert written["observation_counts"]["excluded_options"] > 0
     assert "excluded_options" not in plain.metrics["observation_counts"]
+
+
+def test_forward_rule_traces_recomputes_what_a_run_records(line_world, tmp_path):
+    import copy
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "forward_rule_traces.py"
+    spec = importlib.util.spec_from_file_location("forward_rule_traces", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    _runner(line_world, tmp_path / "out", selector="vote").run()
+    graphs = GraphStore(line_world / "matterport" / "connectivity")
+    observer = ObservationBuilder(module.NoCaptions())
+    for record in read_results(tmp_path / "out" / "results.jsonl").values():
+        bare = copy.deepcopy(record)
+        for step in bare["steps"]:
+            del step["forward"], step["targets"]
+        filled = module.fill_forward(bare, graphs, observer)
+        assert [(s["forward"], s["targets"]) for s in filled["steps"]] == \
+            [(s["forward"], s["targets"]) for s in record["steps"]]

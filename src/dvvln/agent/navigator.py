@@ -45,6 +45,8 @@ class Decision:
             "step": context.step, "viewpoint": context.observation.viewpoint, "options": context.option_texts,
             # where each option leads (None: stop), so a trace can be scored against a reference path
             "targets": {o.letter: o.viewpoint for o in context.observation.options},
+            # what the instruction-free forward rule would take here: an in-run baseline
+            "forward": forward_fallback(context.observation),
             "samples": self.samples, "candidates": [c.trace() for c in self.candidates], "choice": self.letter,
             "verified": self.verified, "skipped": self.skipped, "fallback": self.fallback,
         }

@@ -145,6 +145,10 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
             line += (f"; of {o['verified']} verified ones {o['verified_chose_expert']:.1f}% against "
                      f"{o['verified_top_voted_expert']:.1f}% for the most-voted candidate "
                      f"({o['verified_overrode_vote']} overrode the vote)")
+        forward = o.get("forward_rule") or {}
+        if forward.get("decisions"):
+            line += (f"; where the expert moves ({forward['decisions']}), {forward['agent_chose_expert']:.1f}% against "
+                     f"{forward['forward_chose_expert']:.1f}% for the instruction-free forward rule at the same states")
         if o.get("by_path_position"):
             line += "; by position on the path: " + ", ".join(
                 f"{key}: {b['chose_expert']:.0f}% of {b['decisions']}" for key, b in o["by_path_position"].items())

@@ -97,12 +97,15 @@ def _on_path_table(metrics: dict[str, dict]) -> str:
         rows.append(f"<tr><th>{html.escape(name)}</th><td>{o['decisions']}</td><td>{pct(o['chose_expert'])}</td>"
                     f"<td>{o['verified']}</td><td>{pct(o['verified_chose_expert'])}</td>"
                     f"<td>{pct(o['verified_top_voted_expert'])}</td><td>{o['verified_overrode_vote']}</td>"
+                    f"<td>{pct((o.get('forward_rule') or {}).get('agent_chose_expert'))} vs "
+                    f"{pct((o.get('forward_rule') or {}).get('forward_chose_expert'))}</td>"
                     f"<td>{html.escape(by_position(o.get('by_path_position') or {}))}</td></tr>")
     if not rows:
         return ""
     return ("<h2>Decisions on the reference path</h2><table><tr><th>run</th><th>decisions</th><th>expert's action</th>"
             "<th>verified</th><th>verified: chosen is expert's</th><th>verified: most-voted is expert's</th>"
-            f"<th>overrode the vote</th><th>expert's action by position on the path</th></tr>{''.join(rows)}</table>")
+            "<th>overrode the vote</th><th>expert's move: agent vs forward rule</th>"
+            f"<th>expert's action by position on the path</th></tr>{''.join(rows)}</table>")
 
 
 VIEWER_JS = """

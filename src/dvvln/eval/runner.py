@@ -95,7 +95,11 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
     the vote can be judged on the trajectories it produced, not only teacher-forced.
     ``by_path_position`` splits the share by how far along the path the agent stood
     (0: the start, where one wrong first move loses most R2R episodes; the last key
-    pools the rest). Steps recorded before traces carried option targets are not counted."""
+    pools the rest). Steps recorded before traces carried option targets are not counted.
+
+    ``forward_rule`` compares, on the decisions where the expert moves, the agent with
+    the instruction-free forward rule (smallest turn; the trace's ``forward``) at the
+    very same states: where the agent falls below it, the instruction is costing it."""
     counts = Counter()
     by_position: dict[str, Counter] = {}
     for episode in episodes:
@@ -112,6 +116,11 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
             counts["chose_expert"] += chose
             bucket = str(position) if position < LAST_PATH_POSITION else f"{LAST_PATH_POSITION}+"
             by_position.setdefault(bucket, Counter()).update(decisions=1, chose_expert=int(chose))
+            forward = step.get("forward")
+            if expert is not None and forward is not None:
+                forward_right = targets.get(forward) == expert
+                counts.update(moves=1, moves_chose_expert=int(chose), moves_forward_expert=int(forward_right))
+                by_position[bucket].update(moves=1, forward_expert=int(forward_right))
             candidates = step["candidates"]
             if step["verified"] and candidates:
                 top = candidates[most_voted([c["votes"] for c in candidates])]["letter"]
@@ -130,8 +139,14 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
         "verified_chose_expert": rate("verified_chose_expert", "verified"),
         "verified_top_voted_expert": rate("verified_top_voted_expert", "verified"),
         "verified_overrode_vote": counts["verified_overrode_vote"],
+        "forward_rule": {
+            "decisions": counts["moves"],
+            "agent_chose_expert": rate("moves_chose_expert", "moves"),
+            "forward_chose_expert": rate("moves_forward_expert", "moves"),
+        },
         "by_path_position": {
-            key: {"decisions": c["decisions"], "chose_expert": round(100.0 * c["chose_expert"] / c["decisions"], 2)}
+            key: {"decisions": c["decisions"], "chose_expert": round(100.0 * c["chose_expert"] / c["decisions"], 2),
+                  "forward_rule_expert": round(100.0 * c["forward_expert"] / c["moves"], 2) if c["moves"] else None}
             for key, c in sorted(by_position.items(), key=lambda item: int(item[0].rstrip("+")))
         },
     }
