@@ -99,7 +99,8 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
 
     ``forward_rule`` compares, on the decisions where the expert moves, the agent with
     the instruction-free forward rule (smallest turn; the trace's ``forward``) at the
-    very same states: where the agent falls below it, the instruction is costing it."""
+    very same states: where the agent falls below it, it would do better ignoring the
+    instruction."""
     counts = Counter()
     by_position: dict[str, Counter] = {}
     for episode in episodes:
