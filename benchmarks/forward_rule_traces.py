@@ -5,7 +5,8 @@ graphs and each step's recorded heading.
 
     python benchmarks/forward_rule_traces.py --results runs/r2r-v5-greedy400/results.jsonl
 
-Prints the `on_reference_path` summary as JSON. Steps that already record `forward`
+Prints the `on_reference_path` summary as JSON: over all decisions, over each episode's
+first decision, and over the rest. Steps that already record `forward`
 are taken as they are; older traces cannot come from `--avoid-revisits` runs, whose
 options depend on what the episode had visited.
 """
@@ -60,7 +61,13 @@ def main() -> None:
     graphs = GraphStore(layout.connectivity_dir(args.data))
     observer = ObservationBuilder(NoCaptions())
     filled = {e.episode_id: fill_forward(done[e.episode_id], graphs, observer) for e in episodes}
-    print(json.dumps(decisions_on_reference_path(episodes, filled), indent=1))
+
+    def steps(part: slice) -> dict:
+        return {i: {**record, "steps": record["steps"][part]} for i, record in filled.items()}
+
+    print(json.dumps({"all": decisions_on_reference_path(episodes, filled),
+                      "first_move": decisions_on_reference_path(episodes, steps(slice(0, 1))),
+                      "after_first_move": decisions_on_reference_path(episodes, steps(slice(1, None)))}, indent=1))
 
 
 if __name__ == "__main__":
