@@ -166,3 +166,15 @@ def test_ablation_over_fewer_episodes_than_its_results_hold(line_world, tmp_path
     assert [r["episodes"] for r in rows] == [3, 3]
     value, low, high = rows[1]["paired"]["SR_minus_greedy"]
     assert value == pytest.approx(rows[1]["SR"] - rows[0]["SR"], abs=0.01) and low <= value <= high
+
+
+def test_an_ablation_that_avoids_revisits_says_so(line_world, tmp_path):
+    settings = EvalSettings(split="val_seen", K=2, P=2, R=1, avoid_revisits=True)
+    data = load_eval_data(line_world, settings)
+    ablate(rule_backend(), data, settings, tmp_path / "abl", modes=["greedy", "vote"])
+    assert "(`--avoid-revisits`): not the paper's agent" in (tmp_path / "abl" / "ablation.md").read_text()
+    assert "<code>--avoid-revisits</code>" in build_report(tmp_path / "abl").read_text()
+    plain = EvalSettings(split="val_seen", K=2, P=2, R=1)
+    ablate(rule_backend(), load_eval_data(line_world, plain), plain, tmp_path / "plain", modes=["greedy"])
+    assert "avoid-revisits" not in (tmp_path / "plain" / "ablation.md").read_text()
+    assert "avoid-revisits" not in build_report(tmp_path / "plain").read_text()

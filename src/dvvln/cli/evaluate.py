@@ -159,7 +159,8 @@ def ablate_command(
     llm = _backend(backend, model, adapter, base_url, threads, options)
     rows = ablate(llm, eval_data, settings, out, modes=[m.strip() for m in modes.split(",") if m.strip()],
                   progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} ({m['episodes']} episodes)"))
-    _print_rows(rows, f"{dataset} {split}: {len(eval_data.episodes)} episodes, K={K} P={P} R={R} seed={seed}")
+    _print_rows(rows, f"{dataset} {split}: {len(eval_data.episodes)} episodes, K={K} P={P} R={R} seed={seed}"
+                + (", avoiding revisits (not the paper's agent)" if avoid_revisits else ""))
     typer.echo(f"wrote {out / 'ablation.json'} and {out / 'ablation.md'}")
 
 

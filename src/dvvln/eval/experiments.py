@@ -71,7 +71,7 @@ def ablate(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir:
     for row in rows:
         row["paired"] = paired.get(row["mode"], {})
     atomic_write_json(out_dir / "ablation.json", {"settings": settings.as_dict(), "rows": rows})
-    atomic_write_text(out_dir / "ablation.md", ablation_markdown(rows))
+    atomic_write_text(out_dir / "ablation.md", ablation_markdown(rows, settings.as_dict()))
     return rows
 
 
@@ -117,8 +117,12 @@ def _fmt_ci(value, ci) -> str:
     return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]"
 
 
-def ablation_markdown(rows: Sequence[dict]) -> str:
-    header = "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
+def ablation_markdown(rows: Sequence[dict], settings: Optional[dict] = None) -> str:
+    header = ""
+    if (settings or {}).get("avoid_revisits"):
+        header = ("Options back to viewpoints an episode had visited were left out (`--avoid-revisits`): "
+                  "not the paper's agent.\n\n")
+    header += "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
     header += "|---|---|---|---|---|---|---|---|---|---|---|\n"
     lines = []
     for r in rows:

@@ -152,7 +152,9 @@ def build_report(folder: Path, out: Optional[Path] = None, max_episodes: int = 2
         f"<h1>{html.escape(title)}</h1>",
         f"<p>Source: <code>{html.escape(str(folder))}</code>. Backend: <code>{html.escape(str(first.get('backend')))}</code>. "
         f"Dataset {html.escape(str(config.get('dataset')))} / {html.escape(str(config.get('split')))}; "
-        f"K={config.get('K')} P={config.get('P')} R={config.get('R')} seed={config.get('seed')}.</p>",
+        f"K={config.get('K')} P={config.get('P')} R={config.get('R')} seed={config.get('seed')}"
+        + ("; options back to visited viewpoints left out (<code>--avoid-revisits</code>), not the paper's agent"
+           if config.get("avoid_revisits") else "") + ".</p>",
         "<h2>Metrics (95% bootstrap intervals)</h2>", _metrics_table(metrics), _on_path_table(metrics),
         "<h2>Plots</h2>", "".join(f'<img src="data:image/png;base64,{img}">' for img in images),
         "<h2>Trace viewer</h2><p>Run <select id='run'></select> Episode <select id='episode'></select></p><div id='trace'></div>",
