@@ -6,9 +6,10 @@ graphs and each step's recorded heading.
     python benchmarks/forward_rule_traces.py --results runs/r2r-v5-greedy400/results.jsonl
 
 Prints the `on_reference_path` summary as JSON: over all decisions, over each episode's
-first decision, and over the rest. Steps that already record `forward`
-are taken as they are; older traces cannot come from `--avoid-revisits` runs, whose
-options depend on what the episode had visited.
+first decision, and over the rest. Steps that record `forward` are taken as they are.
+Steps that record `targets` keep the options they were offered, so a `--avoid-revisits`
+run is rebuilt right; steps older than both come from runs made before that flag
+existed, and their options are rebuilt from the graph.
 """
 
 from __future__ import annotations
@@ -43,9 +44,16 @@ def fill_forward(record: dict, graphs: GraphStore, observer: ObservationBuilder)
         if viewpoint != step["viewpoint"]:
             raise ValueError(f"episode {record['episode_id']}, step {index}: the trajectory is at {viewpoint}, "
                              f"the trace at {step['viewpoint']}")
-        observation = observer.observe(graph, viewpoint, heading)
-        step.setdefault("targets", {o.letter: o.viewpoint for o in observation.options})
-        step.setdefault("forward", forward_fallback(observation))
+        recorded = step.get("targets")
+        # the options the step was offered: all of the graph's, less any a run left out
+        exclude = set(graph.neighbors(viewpoint)) - set(recorded.values()) if recorded is not None else ()
+        observation = observer.observe(graph, viewpoint, heading, exclude=exclude)
+        targets = {o.letter: o.viewpoint for o in observation.options}
+        if recorded is not None and targets != recorded:
+            raise ValueError(f"episode {record['episode_id']}, step {index}: the recorded options {recorded} "
+                             f"are not the graph's {targets}")
+        step["targets"] = targets
+        step["forward"] = forward_fallback(observation)
     return record
 
 

@@ -164,6 +164,7 @@ def test_avoid_revisits_leaves_out_visited_viewpoints_unless_nothing_else_is_lef
                 if targets & visited and not targets <= visited:
                     count += 1
         return count
+
     assert offered_revisits(tmp_path / "plain") > 0  # the scripted agent does wander back
     assert offered_revisits(tmp_path / "avoid") == 0
     written = json.loads((tmp_path / "avoid" / "metrics.json").read_text())
@@ -180,13 +181,18 @@ def test_forward_rule_traces_recomputes_what_a_run_records(line_world, tmp_path)
     spec = importlib.util.spec_from_file_location("forward_rule_traces", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    _runner(line_world, tmp_path / "out", selector="vote").run()
     graphs = GraphStore(line_world / "matterport" / "connectivity")
     observer = ObservationBuilder(module.NoCaptions())
-    for record in read_results(tmp_path / "out" / "results.jsonl").values():
-        bare = copy.deepcopy(record)
-        for step in bare["steps"]:
-            del step["forward"], step["targets"]
-        filled = module.fill_forward(bare, graphs, observer)
-        assert [(s["forward"], s["targets"]) for s in filled["steps"]] == \
-            [(s["forward"], s["targets"]) for s in record["steps"]]
+    # traces older than `targets` (rebuilt from the graph), and a --avoid-revisits run's
+    # traces older than `forward` (rebuilt from the options they were offered)
+    for avoid, stripped in ((False, ("forward", "targets")), (True, ("forward",))):
+        out = tmp_path / f"avoid-{avoid}"
+        _runner(line_world, out, selector="vote", avoid_revisits=avoid).run()
+        for record in read_results(out / "results.jsonl").values():
+            bare = copy.deepcopy(record)
+            for step in bare["steps"]:
+                for key in stripped:
+                    del step[key]
+            filled = module.fill_forward(bare, graphs, observer)
+            assert [(s["forward"], s["targets"]) for s in filled["steps"]] == \
+                [(s["forward"], s["targets"]) for s in record["steps"]]
