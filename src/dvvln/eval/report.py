@@ -94,11 +94,11 @@ def _on_path_table(metrics: dict[str, dict]) -> str:
         o = m.get("on_reference_path")
         if not o or not o.get("decisions"):
             continue
+        forward = o.get("forward_rule") or {}
         rows.append(f"<tr><th>{html.escape(name)}</th><td>{o['decisions']}</td><td>{pct(o['chose_expert'])}</td>"
                     f"<td>{o['verified']}</td><td>{pct(o['verified_chose_expert'])}</td>"
                     f"<td>{pct(o['verified_top_voted_expert'])}</td><td>{o['verified_overrode_vote']}</td>"
-                    f"<td>{pct((o.get('forward_rule') or {}).get('agent_chose_expert'))} vs "
-                    f"{pct((o.get('forward_rule') or {}).get('forward_chose_expert'))}</td>"
+                    f"<td>{pct(forward.get('agent_chose_expert'))} vs {pct(forward.get('forward_chose_expert'))}</td>"
                     f"<td>{html.escape(by_position(o.get('by_path_position') or {}))}</td></tr>")
     if not rows:
         return ""
