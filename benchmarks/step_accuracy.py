@@ -49,7 +49,8 @@ def main() -> None:
                                                  + sum(p <= 0.5 for p in by_label[False]) / max(1, len(by_label[False])))
         report["tfv_mean_p_true"] = {str(k): sum(v) / max(1, len(v)) for k, v in by_label.items()}
         report.update(tfv_pair_ranking(tfv, p_true))
-        mev = read_records(args.labels, tasks=("mev",), limit=args.limit)
+        # the expert's-action records only (labels built with --mev-mask landmark also hold wrong actions)
+        mev = [r for r in read_records(args.labels, tasks=("mev",), limit=args.limit) if r.get("label", True)]
         answers = backend.generate([r["prompt"] for r in mev], max_new_tokens=8, stop=("\n",))
         exact = [normalize_entity(parse_entity_answer(a[0])) == normalize_entity(r["masked_entity"])
                  for r, a in zip(mev, answers)]

@@ -136,6 +136,46 @@ def test_expected_mode_uses_one_scored_pass(line_world):
     assert all(kind in ("generate:nav", "score") for kind, _ in backend.calls)
 
 
+def test_predicted_salience_masks_the_candidates_landmarks(line_world):
+    # the window at step 0 masks "sofa"; the candidates predicted "door" (B) and "sofa" (C)
+    instruction = "Walk past the sofa and stop at the door."
+    masked_seen = []
+
+    def mev(letter, i, prompt):
+        masked_seen.append(prompt.split("Instruction: ", 1)[1].split(" Observation:", 1)[0])
+        return " door" if letter == "B" else " sofa"
+
+    def decide(salience, R):
+        masked_seen.clear()
+        backend = RuleBackend(nav=lambda p: [cot("B", "door"), cot("C", "sofa"), cot("C", "sofa"), cot("B", "door")],
+                              tfv=lambda *a: " False", mev=mev)
+        navigator = Navigator(backend, make_selector("mev", K=4, P=2, R=R, salience=salience))
+        (decision,) = navigator.decide(_contexts(line_world, navigator, instruction))
+        return decision, sorted(set(masked_seen))
+
+    window, masked = decide("window", 1)
+    assert masked == ["Walk past the [MASK] and stop at the door."] and window.letter == "C"
+    predicted, masked = decide("predicted", 1)
+    assert masked == ["Walk past the sofa and stop at the [MASK]."] and predicted.letter == "B"
+    assert [c.mev_pattern for c in predicted.candidates] == ["TT", "FF"]
+    # R = 2: both predictions, every candidate checked on both, in the same order
+    both, masked = decide("predicted", 2)
+    assert len(masked) == 2 and [c.mev_pattern for c in both.candidates] == ["TT|FF", "FF|TT"]
+    with pytest.raises(ValueError, match="salience"):
+        make_selector("mev", salience="nearest")
+
+
+def test_predicted_salience_falls_back_to_the_window(line_world):
+    # a prediction the instruction does not contain cannot be masked: the window's entity is
+    backend = RuleBackend(nav=lambda p: [cot("B", "garage"), cot("C", "garage")], tfv=lambda *a: " False",
+                          mev=lambda letter, i, p: " sofa" if letter == "C" else " lamp")
+    navigator = Navigator(backend, make_selector("mev", K=4, P=2, R=1, salience="predicted"))
+    contexts = _contexts(line_world, navigator)
+    (decision,) = navigator.decide(contexts)
+    assert decision.letter == "C" and contexts[0].predictions == ["garage"]
+    assert contexts[0].masked_cache[("predicted", 1)][0][0] == "sofa"
+
+
 def test_adaptive_budget_stops_when_settled(line_world):
     backend = RuleBackend(
         nav=lambda p: [cot("B"), cot("C")],

@@ -149,6 +149,30 @@ def test_verifier_records_are_an_explicit_option(caption_world, spacy_extractor)
     assert again == records
 
 
+def test_landmark_mev_records_mask_the_step_landmark_with_wrong_actions(caption_world, spacy_extractor):
+    episodes = load_episodes(caption_world, "r2r", "train")
+    config = LabelConfig(verifier=True, tfv_negatives=2, mev_mask="landmark", seed=3)
+    records = list(_builder(caption_world, spacy_extractor, config=config).records(episodes))
+    cot = {(r["episode_id"], r["step"]): r for r in records if r["task"] == "cot"}
+    tfv_wrong = {(r["episode_id"], r["step"], r["candidate_letter"]) for r in records if r["task"] == "tfv" and not r["label"]}
+    mev = [r for r in records if r["task"] == "mev"]
+    positives = [r for r in mev if r["label"]]
+    negatives = [r for r in mev if not r["label"]]
+    assert len(positives) == 7 and negatives
+    for r in positives:
+        step = cot[(r["episode_id"], r["step"])]
+        assert r["masked_entity"] == step["landmark"] and r["candidate_letter"] == step["gt_letter"]
+        assert r["target"] == " " + step["landmark"]
+    for r in negatives:
+        assert (r["episode_id"], r["step"], r["candidate_letter"]) in tfv_wrong
+        assert r["candidate_letter"] != r["gt_letter"] and f"Action taken: {r['candidate_letter']}." in r["prompt"]
+        assert r["masked_entity"] == cot[(r["episode_id"], r["step"])]["landmark"]
+    # a wrong action names what its own view shows: at 1_0 step 1 the expert goes to the kitchen
+    assert any(r["target"] != " " + r["masked_entity"] for r in negatives)
+    with pytest.raises(ValueError, match="mev_mask"):
+        LabelConfig(verifier=True, mev_mask="nearest")
+
+
 def test_write_jsonl_is_atomic_and_readable(tmp_path):
     path = tmp_path / "out" / "labels.jsonl"
     assert write_jsonl([{"task": "act", "prompt": "p", "target": " t"}], path) == 1

@@ -104,12 +104,12 @@ class AdaptiveDualSelector:
     name = "dual-adaptive"
 
     def __init__(self, samples: int = 4, judgements: int = 4, entities: int = 1, temperature: float = CANDIDATE_TEMPERATURE,
-                 verify_temperature: float = 1.0):
+                 verify_temperature: float = 1.0, salience: str = "window"):
         self.samples = samples
         self.temperature = temperature
         self.judgements = judgements
         self.tfv = TrueFalseVerifier(samples=1, temperature=verify_temperature)
-        self.mev = MaskedEntityVerifier(entities=entities, samples=1, temperature=verify_temperature)
+        self.mev = MaskedEntityVerifier(entities=entities, samples=1, temperature=verify_temperature, salience=salience)
         self.verifiers = [self.tfv, self.mev]
         self.rounds_used: list[int] = []
 
@@ -141,13 +141,14 @@ class AdaptiveDualSelector:
 
 
 def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: float = CANDIDATE_TEMPERATURE,
-                  verify_temperature: float = 1.0) -> Selector:
+                  verify_temperature: float = 1.0, salience: str = "window") -> Selector:
     if name == "greedy":
         return GreedySelector()
     if name == "vote":
         return VoteSelector(samples=K, temperature=temperature)
     tfv = lambda expected=False: TrueFalseVerifier(samples=P, temperature=verify_temperature, expected=expected)  # noqa: E731
-    mev = lambda expected=False: MaskedEntityVerifier(entities=R, samples=P, temperature=verify_temperature, expected=expected)  # noqa: E731
+    mev = lambda expected=False: MaskedEntityVerifier(entities=R, samples=P, temperature=verify_temperature,  # noqa: E731
+                                                      expected=expected, salience=salience)
     if name == "tfv":
         return VerifiedSelector("tfv", [tfv()], samples=K, temperature=temperature)
     if name == "mev":
@@ -158,5 +159,5 @@ def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: fl
         return VerifiedSelector("dual-ev", [tfv(True), mev(True)], samples=K, temperature=temperature)
     if name == "dual-adaptive":
         return AdaptiveDualSelector(samples=K, judgements=P, entities=R, temperature=temperature,
-                                    verify_temperature=verify_temperature)
+                                    verify_temperature=verify_temperature, salience=salience)
     raise ValueError(f"unknown selector {name!r}: choose from {', '.join(SELECTOR_NAMES)}")

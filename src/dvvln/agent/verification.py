@@ -38,7 +38,10 @@ class DecisionContext:
     entities: list[str] = field(default_factory=list)
     #: the prompt the candidates were sampled from (set by the navigator); TFV extends it
     navigation_prompt: str = ""
-    #: masked instructions by entity count, computed once per decision (see MaskedEntityVerifier.masked)
+    #: the candidates' predicted landmarks in decoding order (MEV's "predicted" salience)
+    predictions: list[str] = field(default_factory=list)
+    #: masked instructions by salience rule and entity count, computed once per decision
+    #: (see MaskedEntityVerifier.masked)
     masked_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -148,35 +151,69 @@ def semantic_match(answer: str, entity: str) -> bool:
     return len(a & set(e)) / len(a | set(e)) >= 0.5
 
 
+SALIENCE_RULES = ("window", "predicted")
+"""How MEV picks the R salient entities of a step (the paper does not say):
+
+window     a window over the instruction's entities that slides with the step index
+predicted  the landmarks the step's candidates predicted ("Prediction: ..."), distinct,
+           in decoding order, those that occur in the instruction; the window's
+           entities, then the instruction's others in order, fill what is left of R.
+           Every candidate of the step is checked on the same entities, so the
+           scores stay comparable across candidates.
+"""
+
+
 class MaskedEntityVerifier:
     """S_MEV = sum over R masked entities of exact recoveries among P samples."""
 
-    def __init__(self, entities: int = 1, samples: int = 4, temperature: float = 1.0, top_p: float = 1.0, expected: bool = False):
+    def __init__(self, entities: int = 1, samples: int = 4, temperature: float = 1.0, top_p: float = 1.0,
+                 expected: bool = False, salience: str = "window"):
+        if salience not in SALIENCE_RULES:
+            raise ValueError(f"unknown MEV salience rule {salience!r}: choose from {', '.join(SALIENCE_RULES)}")
         self.entities = entities
         self.samples = samples
         self.temperature = temperature
         self.top_p = top_p
         self.expected = expected
+        self.salience = salience
         self.name = "mev-ev" if expected else "mev"
         self.stats = VerifierStats()
 
     def masked(self, context: DecisionContext) -> list[tuple[str, str]]:
         """(entity, masked instruction) pairs for the R salient entities of this step
         (cached on the context: every candidate and every adaptive round asks again)."""
-        cached = context.masked_cache.get(self.entities)
+        key = (self.salience, self.entities)
+        cached = context.masked_cache.get(key)
         if cached is not None:
             return cached
+        chosen: list[str] = []
         pairs = []
-        for entity in salient_entities(context.entities, context.step, self.entities):
+
+        def take(entity: str) -> None:
+            if len(pairs) >= self.entities or not entity or normalize_entity(entity) in chosen:
+                return
             try:
                 pairs.append((entity, mask_entity(context.instruction, entity)))
             except ValueError:
-                continue  # an extractor may normalise an entity away from its surface form
-        context.masked_cache[self.entities] = pairs
+                return  # not in the instruction's surface form (a paraphrase, an extractor's normalisation)
+            chosen.append(normalize_entity(entity))
+
+        if self.salience == "predicted":
+            for prediction in context.predictions:
+                take(prediction)
+        for entity in salient_entities(context.entities, context.step, self.entities):
+            take(entity)
+        if len(pairs) < self.entities and self.salience == "predicted":
+            for entity in context.entities:
+                take(entity)
+        context.masked_cache[key] = pairs
         return pairs
 
     def verify(self, backend, items, seed):
         jobs = []  # (candidate, entity, prompt)
+        for context, candidate in items:
+            if candidate.prediction and candidate.prediction not in context.predictions:
+                context.predictions.append(candidate.prediction)
         for context, candidate in items:
             for entity, masked in self.masked(context):
                 prompt = build_mev_prompt(masked, context.option_texts, context.history, candidate.action_text(context.observation))

@@ -122,6 +122,8 @@ def ablation_markdown(rows: Sequence[dict], settings: Optional[dict] = None) -> 
     if (settings or {}).get("avoid_revisits"):
         header = ("Options back to viewpoints an episode had visited were left out (`--avoid-revisits`): "
                   "not the paper's agent.\n\n")
+    if (settings or {}).get("mev_salience", "window") != "window":
+        header += f"MEV masked the `{settings['mev_salience']}` entities (`--mev-salience`).\n\n"
     header += "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
     header += "|---|---|---|---|---|---|---|---|---|---|---|\n"
     lines = []

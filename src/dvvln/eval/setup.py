@@ -11,7 +11,7 @@ from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
 from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, make_selector
-from dvvln.agent.verification import TrueFalseVerifier
+from dvvln.agent.verification import SALIENCE_RULES, TrueFalseVerifier
 from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
@@ -78,7 +78,13 @@ class EvalSettings:
     entities: str = "lexical"
     #: leave out options back to visited viewpoints (NavEnv); off is the paper's agent
     avoid_revisits: bool = False
+    #: which entities MEV masks (agent.verification.SALIENCE_RULES); window is the first design
+    mev_salience: str = "window"
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mev_salience not in SALIENCE_RULES:
+            raise ValueError(f"unknown MEV salience {self.mev_salience!r}: choose from {', '.join(SALIENCE_RULES)}")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -126,7 +132,8 @@ def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
 
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
-                             temperature=settings.temperature, verify_temperature=settings.verify_temperature)
+                             temperature=settings.temperature, verify_temperature=settings.verify_temperature,
+                             salience=settings.mev_salience)
     style = (getattr(backend, "adapter_config", None) or {}).get("tfv_prompt")
     runs_tfv = any(isinstance(v, TrueFalseVerifier) for v in selector.verifiers)
     if runs_tfv and style is not None and style != TFV_PROMPT_STYLE:

@@ -14,6 +14,15 @@ From one step come records for the three pretraining tasks (pred, vm, act), the 
 CoT (cot) and, as an explicit option that the paper does not use, verifier training
 records (tfv: True for the ground-truth candidate, False for wrong ones; mev: recover
 a masked entity given the ground-truth action).
+
+Which entity MEV records mask (``LabelConfig.mev_mask``): ``random``, any instruction
+entity, is the first design; most of them say nothing about the step's action, so a
+verifier trained on them does not learn to tell candidates apart. ``landmark`` masks
+the step's landmark (the entity the next expert view matches, what the agent's
+"predicted" MEV salience masks at inference) and adds, for every TFV negative, a
+record with the wrong action whose target is the entity that action's view matches:
+the model learns to name what the action leads to, so recovery succeeds only for
+candidates whose view shows the masked landmark.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ from dvvln.train.entities import EntityExtractor, occurs_in
 from dvvln.train.matching import EntityMatcher, ViewRef, pick_entity
 
 NAVIGATION_TASKS = ("pred", "vm", "act", "cot")
+MEV_MASKS = ("random", "landmark")
 
 
 @dataclass
@@ -45,6 +55,8 @@ class LabelConfig:
     verifier: bool = False
     tfv_negatives: int = 1
     mev_entities: int = 1
+    #: random (any instruction entity, the expert's action) or landmark (see the module doc)
+    mev_mask: str = "random"
     in_context_example: bool = False
     seed: int = 0
 
@@ -54,6 +66,8 @@ class LabelConfig:
             raise ValueError(f"unknown label tasks {unknown}: expected some of {NAVIGATION_TASKS}")
         if self.tfv_negatives < 0 or self.mev_entities < 0:
             raise ValueError("tfv_negatives and mev_entities must be >= 0")
+        if self.mev_mask not in MEV_MASKS:
+            raise ValueError(f"unknown mev_mask {self.mev_mask!r}: expected one of {', '.join(MEV_MASKS)}")
 
 
 @dataclass
@@ -253,8 +267,12 @@ class LabelBuilder:
             rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}")
             wrong = [o for o in step.observation.options if o.letter != step.gt_letter]
             negatives = rng.sample(wrong, min(config.tfv_negatives, len(wrong)))
-            masked = [e for e in step.entities if occurs_in(e, step.episode.instruction)]
-            masked = rng.sample(masked, min(config.mev_entities, len(masked)))
+            if config.mev_mask == "landmark":
+                masked = [step.landmark] if step.landmark_source == "instruction" and config.mev_entities > 0 \
+                    and occurs_in(step.landmark, step.episode.instruction) else []
+            else:
+                masked = [e for e in step.entities if occurs_in(e, step.episode.instruction)]
+                masked = rng.sample(masked, min(config.mev_entities, len(masked)))
             plans.append((step, negatives, masked))
             for option in negatives:
                 view = ViewRef(step.episode.scan, step.observation.viewpoint, option.heading, option.elevation,
@@ -266,6 +284,7 @@ class LabelBuilder:
         scores = iter(self.matcher.scores(with_entities))
         records = []
         for step, negatives, masked in plans:
+            wrong_landmarks: list[tuple[object, str]] = []
             positive = self._base(step, "tfv")
             candidate = prompts.cot_target(step.landmark, step.gt_letter).strip()
             positive.update(
@@ -288,19 +307,29 @@ class LabelBuilder:
                     target=prompts.tfv_target(False),
                 )
                 records.append(negative)
+                wrong_landmarks.append((option, landmark))
             gt_option = step.observation.option(step.gt_letter)
             assert gt_option is not None
             for entity in masked:
+                instruction = prompts.mask_entity(step.episode.instruction, entity)
                 record = self._base(step, "mev")
                 record.update(
                     masked_entity=entity, candidate_letter=step.gt_letter,
-                    prompt=prompts.build_mev_prompt(
-                        prompts.mask_entity(step.episode.instruction, entity), step.option_texts,
-                        step.history, gt_option.text,
-                    ),
+                    prompt=prompts.build_mev_prompt(instruction, step.option_texts, step.history, gt_option.text),
                     target=prompts.mev_target(entity),
                 )
                 records.append(record)
+                if config.mev_mask != "landmark":
+                    continue
+                record["label"] = True
+                for option, landmark in wrong_landmarks:
+                    record = self._base(step, "mev")
+                    record.update(
+                        masked_entity=entity, candidate_letter=option.letter, label=False,
+                        prompt=prompts.build_mev_prompt(instruction, step.option_texts, step.history, option.text),
+                        target=prompts.mev_target(landmark),
+                    )
+                    records.append(record)
         return records
 
     def records(self, episodes: Iterable[Episode]) -> Iterator[dict]:
