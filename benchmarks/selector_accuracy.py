@@ -13,8 +13,11 @@ the first candidate and over the vote. Greedy (temperature 0) is decoded apart.
 
 Prints JSON: the steps, how many were verified (the candidates disagreed), how often
 the expert's action was among the candidates there (the ceiling of any selector), and
-per selector its expert-action share over verified steps, with the paired difference
-to greedy and to vote and a 95% bootstrap interval over episodes.
+per selector its expert-action share over all steps and over the verified ones, with
+the paired difference (all steps, points) to greedy and to vote and a 95% bootstrap
+interval over episodes. Where nothing was verified every selector executes the one
+candidate; greedy is its own decode everywhere. ``--greedy-candidate`` makes the first
+candidate the temperature-0 decode (K - 1 sampled), as ``dvvln eval --greedy-candidate``.
 """
 
 from __future__ import annotations
@@ -68,16 +71,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--chunk", type=int, default=64, help="decisions per backend call")
+    parser.add_argument("--greedy-candidate", action="store_true", help="the first candidate is the temperature-0 decode")
     args = parser.parse_args()
 
     settings = EvalSettings(dataset=args.dataset, split=args.split, limit=args.episodes, selector="vote",
-                            K=args.K, P=args.P, R=args.R, seed=args.seed)
+                            K=args.K, P=args.P, R=args.R, seed=args.seed, greedy_candidate=args.greedy_candidate)
     if args.temperature is not None:
         settings.temperature = args.temperature
     data = load_eval_data(resolve_data_root(args.data), settings)
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     sampler = make_navigator(backend, settings)
-    greedy = make_navigator(backend, EvalSettings(**{**settings.as_dict(), "selector": "greedy"}))
+    greedy = make_navigator(backend, EvalSettings(**{**settings.as_dict(), "selector": "greedy", "greedy_candidate": False}))
 
     contexts, experts = [], []
     for episode in data.episodes:
@@ -99,43 +103,48 @@ def main() -> None:
     report: dict = {
         "adapter": args.adapter, "split": args.split, "episodes": len(data.episodes), "steps": len(contexts),
         "temperature": settings.temperature, "K": args.K, "P": args.P, "R": args.R,
-        "numerics": getattr(backend, "numerics", None),
-        "greedy_all_steps": round(100 * np.mean([g == e for g, e in zip(greedy_letters, experts)]), 2),
+        "greedy_candidate": args.greedy_candidate, "numerics": getattr(backend, "numerics", None),
         "verified_steps": len(verified),
         "expert_among_candidates": round(100 * np.mean([experts[i] in {c.letter for c in decisions[i].candidates}
                                                         for i in verified]), 2) if verified else None,
     }
-    picks: dict[str, list[str]] = {
-        "greedy": [greedy_letters[i] for i in verified],
-        "first": [decisions[i].candidates[0].letter for i in verified],
-        "vote": [decisions[i].candidates[most_voted([c.votes for c in decisions[i].candidates])].letter for i in verified],
-    }
+    # every selector executes the one candidate (or the fallback) where nothing was verified
+    executed = [d.letter for d in decisions]
+    picks: dict[str, list[str]] = {"greedy": greedy_letters}
+
+    def with_choices(chosen: dict[int, str]) -> list[str]:
+        return [chosen.get(i, letter) for i, letter in enumerate(executed)]
+
+    picks["first"] = with_choices({i: decisions[i].candidates[0].letter for i in verified})
+    picks["vote"] = with_choices({i: decisions[i].candidates[most_voted([c.votes for c in decisions[i].candidates])].letter
+                                  for i in verified})
     for name in [s for s in args.selectors.split(",") if s]:
         for salience in [s for s in args.salience.split(",") if s] if name != "tfv" else ["window"]:
             selector = make_selector(name, K=args.K, P=args.P, R=args.R, temperature=settings.temperature,
                                      verify_temperature=settings.verify_temperature, salience=salience)
-            chosen: list[str] = []
+            chosen: dict[int, str] = {}
             for start in range(0, len(verified), args.chunk):
-                items = []
-                for i in verified[start:start + args.chunk]:
+                items, indices = [], verified[start:start + args.chunk]
+                for i in indices:
                     context = copy.deepcopy(contexts[i])
                     context.masked_cache.clear()
                     context.predictions = []
                     items.append((context, copy.deepcopy(decisions[i].candidates)))
-                for (context, candidates), pick in zip(items, selector.choose(backend, items, args.seed)):
-                    chosen.append(candidates[pick].letter)
-            picks[name if name == "tfv" else f"{name}/{salience}"] = chosen
-    episodes_of = [contexts[i].episode_id for i in verified]
+                for i, (context, candidates), pick in zip(indices, items, selector.choose(backend, items, args.seed)):
+                    chosen[i] = candidates[pick].letter
+            picks[name if name == "tfv" else f"{name}/{salience}"] = with_choices(chosen)
+    episodes_of = [c.episode_id for c in contexts]
     rows = {}
     for name, letters in picks.items():
-        hits = [int(letter == experts[i]) for letter, i in zip(letters, verified)]
-        row = {"expert_share": round(100 * float(np.mean(hits)), 2) if hits else None}
+        hits = [int(letter == expert) for letter, expert in zip(letters, experts)]
+        row = {"all_steps": round(100 * float(np.mean(hits)), 2),
+               "verified_steps": round(100 * float(np.mean([hits[i] for i in verified])), 2) if verified else None}
         for base in ("greedy", "vote"):
             if name != base:
-                base_hits = [int(letter == experts[i]) for letter, i in zip(picks[base], verified)]
+                base_hits = [int(letter == expert) for letter, expert in zip(picks[base], experts)]
                 row[f"minus_{base}"] = paired_interval(list(zip(episodes_of, [h - b for h, b in zip(hits, base_hits)])))
         rows[name] = row
-    report["on_verified_steps"] = rows
+    report["expert_share"] = rows
     report["seconds"] = round(time.perf_counter() - begin, 1)
     print(json.dumps(report, indent=1))
 

@@ -7,7 +7,7 @@ from dvvln.agent.selectors import AdaptiveDualSelector, best_index, make_selecto
 from dvvln.agent.verification import Candidate
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
-from tests.scripted import RuleBackend, cot, log
+from tests.scripted import RuleBackend, cot, log, prompt_kind
 
 LETTERS = ["A", "B", "C", "D"]
 
@@ -134,6 +134,32 @@ def test_expected_mode_uses_one_scored_pass(line_world):
     assert decision.candidates[1].tfv_score == pytest.approx(4 * 0.9)
     assert decision.candidates[0].mev_score == pytest.approx(2 * 4 * 0.1)
     assert all(kind in ("generate:nav", "score") for kind, _ in backend.calls)
+
+
+class GreedyAwareBackend(RuleBackend):
+    """The temperature-0 decode answers B; samples answer C, D, C."""
+
+    def generate(self, prompts, n=1, temperature=0.0, **kw):
+        if prompt_kind(prompts[0]) == "nav":
+            self.nav = (lambda p: [cot("B")]) if temperature == 0 else (lambda p: [cot("C"), cot("D"), cot("C")])
+            self.temperatures.append((temperature, n))
+        return super().generate(prompts, n=n, temperature=temperature, **kw)
+
+
+@pytest.mark.parametrize("greedy_candidate", [False, True])
+def test_greedy_candidate_puts_the_direct_decode_first(line_world, greedy_candidate):
+    backend = GreedyAwareBackend(nav=None, tfv=lambda *a: " False", mev=lambda *a: " lamp")
+    backend.temperatures = []
+    navigator = Navigator(backend, make_selector("dual", K=4, P=2), config=NavigatorConfig(greedy_candidate=greedy_candidate))
+    (decision,) = navigator.decide(_contexts(line_world, navigator))
+    if greedy_candidate:
+        # one greedy decode and K - 1 samples; all scores tie, so the earliest (the direct decode) wins
+        assert backend.temperatures == [(0.0, 1), (0.2, 3)]
+        assert [c.letter for c in decision.candidates] == ["B", "C", "D"] and decision.letter == "B"
+        assert len(decision.samples) == 4
+    else:
+        assert backend.temperatures == [(0.2, 4)]
+        assert [c.letter for c in decision.candidates] == ["C", "D"] and decision.letter == "C"
 
 
 def test_predicted_salience_masks_the_candidates_landmarks(line_world):

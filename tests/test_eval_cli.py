@@ -65,6 +65,14 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     avoiding = [str(tmp_path / "avoid") if a == str(out) else a for a in args] + ["--avoid-revisits"]
     assert CliRunner().invoke(app, avoiding).exit_code == 0
     assert json.loads((tmp_path / "avoid" / "metrics.json").read_text())["config"]["avoid_revisits"] is True
+    variant = [str(tmp_path / "variant") if a == str(out) else a for a in args] + [
+        "--mev-salience", "predicted", "--greedy-candidate"]
+    assert CliRunner().invoke(app, variant).exit_code == 0
+    config = json.loads((tmp_path / "variant" / "metrics.json").read_text())["config"]
+    assert config["mev_salience"] == "predicted" and config["greedy_candidate"] is True
+    assert metrics["config"]["mev_salience"] == "window" and metrics["config"]["greedy_candidate"] is False
+    wrong = CliRunner().invoke(app, args[:-2] + ["--seed", "3", "--mev-salience", "nearest"])
+    assert wrong.exit_code == 2 and "unknown MEV salience 'nearest'" in wrong.output
     served = CliRunner().invoke(app, args[:-2] + ["--backend", "openai", "--autocast", "off"])
     assert served.exit_code == 2 and "--autocast applies to --backend hf" in served.output
 
@@ -178,3 +186,12 @@ def test_an_ablation_that_avoids_revisits_says_so(line_world, tmp_path):
     ablate(rule_backend(), load_eval_data(line_world, plain), plain, tmp_path / "plain", modes=["greedy"])
     assert "avoid-revisits" not in (tmp_path / "plain" / "ablation.md").read_text()
     assert "avoid-revisits" not in build_report(tmp_path / "plain").read_text()
+
+
+def test_an_ablation_names_its_agent_variants(line_world, tmp_path):
+    settings = EvalSettings(split="val_seen", K=2, P=2, R=1, mev_salience="predicted", greedy_candidate=True)
+    ablate(rule_backend(), load_eval_data(line_world, settings), settings, tmp_path / "abl", modes=["greedy", "mev"])
+    table = (tmp_path / "abl" / "ablation.md").read_text()
+    assert "`predicted` entities (`--mev-salience`)" in table and "(`--greedy-candidate`)" in table
+    page = build_report(tmp_path / "abl").read_text()
+    assert "MEV salience <code>predicted</code>" in page and "temperature-0 decode" in page

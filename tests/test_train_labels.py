@@ -167,8 +167,9 @@ def test_landmark_mev_records_mask_the_step_landmark_with_wrong_actions(caption_
         assert (r["episode_id"], r["step"], r["candidate_letter"]) in tfv_wrong
         assert r["candidate_letter"] != r["gt_letter"] and f"Action taken: {r['candidate_letter']}." in r["prompt"]
         assert r["masked_entity"] == cot[(r["episode_id"], r["step"])]["landmark"]
-    # a wrong action names what its own view shows: at 1_0 step 1 the expert goes to the kitchen
-    assert any(r["target"] != " " + r["masked_entity"] for r in negatives)
+    # a wrong action names what its own view shows, never the landmark itself, never for stop
+    assert all(r["target"] != " " + r["masked_entity"] for r in negatives)
+    assert all(r["candidate_letter"] != "A" for r in negatives)
     with pytest.raises(ValueError, match="mev_mask"):
         LabelConfig(verifier=True, mev_mask="nearest")
 

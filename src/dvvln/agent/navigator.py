@@ -1,7 +1,8 @@
 """The DV-VLN decision procedure, batched over many episodes.
 
 Per step: sample K chain-of-thought answers per episode (one backend call for all
-episodes), keep the distinct parsable actions in decoding order, execute at once when
+episodes; with ``greedy_candidate`` the first is the temperature-0 decode, one more
+call), keep the distinct parsable actions in decoding order, execute at once when
 they all agree, and otherwise let the selector verify and choose (one call per
 verifier for all episodes).
 """
@@ -29,6 +30,9 @@ class NavigatorConfig:
     max_new_tokens: int = 40
     in_context_example: bool = True
     seed: int = 0
+    #: make the first of the K candidates the temperature-0 decode and sample K - 1;
+    #: off is the paper's K samples. Ties then go to the direct prediction.
+    greedy_candidate: bool = False
 
 
 @dataclass
@@ -91,11 +95,21 @@ class Navigator:
         selector = self.selector
         for context in contexts:
             context.navigation_prompt = self.prompt(context)
-        outputs = self.backend.generate(
-            [c.navigation_prompt for c in contexts], n=selector.samples, temperature=selector.temperature,
-            top_p=self.config.top_p if selector.temperature > 0 else 1.0,
-            max_new_tokens=self.config.max_new_tokens, stop=("\n",), seed=derive_seed(self.config.seed, "navigate"),
-        )
+        prompts = [c.navigation_prompt for c in contexts]
+        greedy_first = self.config.greedy_candidate and selector.samples > 1 and selector.temperature > 0
+        sampled = selector.samples - 1 if greedy_first else selector.samples
+        outputs: list[list[str]] = [[] for _ in prompts]
+        if greedy_first:
+            outputs = [list(texts) for texts in self.backend.generate(
+                prompts, n=1, temperature=0.0, top_p=1.0, max_new_tokens=self.config.max_new_tokens, stop=("\n",),
+                seed=derive_seed(self.config.seed, "navigate-greedy"))]
+        if sampled > 0:
+            samples = self.backend.generate(
+                prompts, n=sampled, temperature=selector.temperature,
+                top_p=self.config.top_p if selector.temperature > 0 else 1.0,
+                max_new_tokens=self.config.max_new_tokens, stop=("\n",), seed=derive_seed(self.config.seed, "navigate"),
+            )
+            outputs = [first + list(rest) for first, rest in zip(outputs, samples)]
         decisions: list[Optional[Decision]] = []
         to_verify: list[tuple[int, DecisionContext, list[Candidate]]] = []
         for index, (context, samples) in enumerate(zip(contexts, outputs)):

@@ -44,6 +44,9 @@ RevisitOpt = typer.Option(False, "--avoid-revisits/--allow-revisits",
                                "counted as excluded_options in metrics.json).")
 SalienceOpt = typer.Option("window", "--mev-salience",
                            help="Entities MEV masks: window (slides with the step) or predicted (the candidates' predicted landmarks).")
+GreedyCandidateOpt = typer.Option(False, "--greedy-candidate/--sampled-candidates",
+                                  help="Make the first of the K candidates the temperature-0 decode (K - 1 sampled); "
+                                       "the paper samples all K.")
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
@@ -113,7 +116,7 @@ def eval_command(
     temperature: float = TempOpt, verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
     example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
-    avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt,
+    avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -123,7 +126,8 @@ def eval_command(
                          captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, in_context_example=example, max_new_tokens=max_new_tokens,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience)
+                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
+                         greedy_candidate=greedy_candidate)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     if ray is not None:
@@ -149,7 +153,7 @@ def ablate_command(
     verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt, batch_episodes: Optional[int] = BatchOpt,
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
-    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt,
+    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
@@ -158,7 +162,8 @@ def ablate_command(
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience)
+                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
+                         greedy_candidate=greedy_candidate)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
@@ -166,7 +171,8 @@ def ablate_command(
                   progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} ({m['episodes']} episodes)"))
     _print_rows(rows, f"{dataset} {split}: {len(eval_data.episodes)} episodes, K={K} P={P} R={R} seed={seed}"
                 + (", avoiding revisits (not the paper's agent)" if avoid_revisits else "")
-                + (f", MEV salience {mev_salience}" if mev_salience != "window" else ""))
+                + (f", MEV salience {mev_salience}" if mev_salience != "window" else "")
+                + (", greedy first candidate" if greedy_candidate else ""))
     typer.echo(f"wrote {out / 'ablation.json'} and {out / 'ablation.md'}")
 
 
@@ -182,7 +188,7 @@ def sweep_command(
     ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at K=4); empty skips the axis."),
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
-    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt,
+    autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
 ) -> None:
     """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
@@ -193,7 +199,8 @@ def sweep_command(
     settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
                          captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
                          seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience)
+                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
+                         greedy_candidate=greedy_candidate)
     settings.extra = {"adapter": adapter, "model": model, "backend": backend}
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)

@@ -124,6 +124,8 @@ def ablation_markdown(rows: Sequence[dict], settings: Optional[dict] = None) -> 
                   "not the paper's agent.\n\n")
     if (settings or {}).get("mev_salience", "window") != "window":
         header += f"MEV masked the `{settings['mev_salience']}` entities (`--mev-salience`).\n\n"
+    if (settings or {}).get("greedy_candidate"):
+        header += "The first candidate of each step was the temperature-0 decode (`--greedy-candidate`).\n\n"
     header += "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
     header += "|---|---|---|---|---|---|---|---|---|---|---|\n"
     lines = []

@@ -156,7 +156,8 @@ def build_report(folder: Path, out: Optional[Path] = None, max_episodes: int = 2
         + ("; options back to visited viewpoints left out (<code>--avoid-revisits</code>), not the paper's agent"
            if config.get("avoid_revisits") else "")
         + (f"; MEV salience <code>{html.escape(str(config['mev_salience']))}</code>"
-           if config.get("mev_salience", "window") != "window" else "") + ".</p>",
+           if config.get("mev_salience", "window") != "window" else "")
+        + ("; the first candidate is the temperature-0 decode" if config.get("greedy_candidate") else "") + ".</p>",
         "<h2>Metrics (95% bootstrap intervals)</h2>", _metrics_table(metrics), _on_path_table(metrics),
         "<h2>Plots</h2>", "".join(f'<img src="data:image/png;base64,{img}">' for img in images),
         "<h2>Trace viewer</h2><p>Run <select id='run'></select> Episode <select id='episode'></select></p><div id='trace'></div>",

@@ -80,6 +80,8 @@ class EvalSettings:
     avoid_revisits: bool = False
     #: which entities MEV masks (agent.verification.SALIENCE_RULES); window is the first design
     mev_salience: str = "window"
+    #: the first candidate is the temperature-0 decode (K - 1 sampled); off is the paper's K samples
+    greedy_candidate: bool = False
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -141,7 +143,8 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
                       f"{TFV_PROMPT_STYLE!r} one: its True/False judgements will be off; retrain it on labels "
                       "written by this version (`dvvln labels ... --verifier`)", stacklevel=2)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
-                             in_context_example=prompt_example_for(backend, settings), seed=settings.seed)
+                             in_context_example=prompt_example_for(backend, settings), seed=settings.seed,
+                             greedy_candidate=settings.greedy_candidate)
     return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
 
 

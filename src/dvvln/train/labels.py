@@ -20,9 +20,10 @@ entity, is the first design; most of them say nothing about the step's action, s
 verifier trained on them does not learn to tell candidates apart. ``landmark`` masks
 the step's landmark (the entity the next expert view matches, what the agent's
 "predicted" MEV salience masks at inference) and adds, for every TFV negative, a
-record with the wrong action whose target is the entity that action's view matches:
-the model learns to name what the action leads to, so recovery succeeds only for
-candidates whose view shows the masked landmark.
+record with the wrong action whose target is the entity that action's view matches
+(skipped for stop, for a view with no caption, and when that entity is the landmark
+itself): the model learns to name what the action leads to, so recovery succeeds
+only for candidates whose view shows the masked landmark.
 """
 
 from __future__ import annotations
@@ -323,6 +324,9 @@ class LabelBuilder:
                     continue
                 record["label"] = True
                 for option, landmark in wrong_landmarks:
+                    same = prompts.normalize_entity(landmark) == prompts.normalize_entity(entity)
+                    if option.is_stop or option.caption_missing or same:
+                        continue  # no view to name, or the view matches the landmark too: no contrast to learn
                     record = self._base(step, "mev")
                     record.update(
                         masked_entity=entity, candidate_letter=option.letter, label=False,
