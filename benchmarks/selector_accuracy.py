@@ -134,15 +134,14 @@ def main() -> None:
                     chosen[i] = candidates[pick].letter
             picks[name if name == "tfv" else f"{name}/{salience}"] = with_choices(chosen)
     episodes_of = [c.episode_id for c in contexts]
+    hits = {name: [int(letter == expert) for letter, expert in zip(letters, experts)] for name, letters in picks.items()}
     rows = {}
-    for name, letters in picks.items():
-        hits = [int(letter == expert) for letter, expert in zip(letters, experts)]
-        row = {"all_steps": round(100 * float(np.mean(hits)), 2),
-               "verified_steps": round(100 * float(np.mean([hits[i] for i in verified])), 2) if verified else None}
+    for name, own in hits.items():
+        row = {"all_steps": round(100 * float(np.mean(own)), 2),
+               "verified_steps": round(100 * float(np.mean([own[i] for i in verified])), 2) if verified else None}
         for base in ("greedy", "vote"):
             if name != base:
-                base_hits = [int(letter == expert) for letter, expert in zip(picks[base], experts)]
-                row[f"minus_{base}"] = paired_interval(list(zip(episodes_of, [h - b for h, b in zip(hits, base_hits)])))
+                row[f"minus_{base}"] = paired_interval(list(zip(episodes_of, [h - b for h, b in zip(own, hits[base])])))
         rows[name] = row
     report["expert_share"] = rows
     report["seconds"] = round(time.perf_counter() - begin, 1)

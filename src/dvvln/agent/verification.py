@@ -211,9 +211,10 @@ class MaskedEntityVerifier:
 
     def verify(self, backend, items, seed):
         jobs = []  # (candidate, entity, prompt)
-        for context, candidate in items:
-            if candidate.prediction and candidate.prediction not in context.predictions:
-                context.predictions.append(candidate.prediction)
+        if self.salience == "predicted":
+            for context, candidate in items:
+                if candidate.prediction and candidate.prediction not in context.predictions:
+                    context.predictions.append(candidate.prediction)
         for context, candidate in items:
             for entity, masked in self.masked(context):
                 prompt = build_mev_prompt(masked, context.option_texts, context.history, candidate.action_text(context.observation))
