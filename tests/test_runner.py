@@ -96,6 +96,50 @@ def test_runs_record_their_numerics_and_a_resume_on_other_arithmetic_warns(line_
     assert plain["numerics"] == {"unrecorded": 6}
 
 
+def _without_wall_time(record: dict) -> dict:
+    record = json.loads(json.dumps(record))
+    record["cost"].pop("wall_seconds")
+    return record
+
+
+@pytest.fixture(scope="module")
+def tiny_llama(tmp_path_factory):
+    from dvvln.llm.tiny import build_tiny_llama
+
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+
+
+@pytest.mark.parametrize("killed_after", [1, 2], ids=["inside-a-group", "between-groups"])
+def test_a_resume_keeps_lock_step_groups_and_starts_each_from_a_clear_prefix_store(
+        line_world, tmp_path, tiny_llama, killed_after):
+    """A run killed after its first episode (inside the first lock-step group) or its
+    second (between groups), resumed in a fresh backend, computes the later groups
+    exactly as the uninterrupted run did: with the same members (a phase's cost is
+    shared among them), and with no prompt states kept from earlier groups (the
+    reused-token counts would differ, and under bf16 the choices could)."""
+    from dvvln.llm.hf import HFBackend
+
+    def run(out, **kwargs):
+        backend = HFBackend(tiny_llama, device="cpu", dtype="fp32", autocast=False, prefix_cache_tokens=1 << 16)
+        return _runner(line_world, out, backend=backend, batch=2, selector="greedy", **kwargs).run()
+
+    run(tmp_path / "ref")
+    reference = read_results(tmp_path / "ref" / "results.jsonl")
+    assert sum(r["cost"]["cached_prompt_tokens"] for r in reference.values()) > 0
+
+    def kill(record):
+        if len(read_results(tmp_path / "run" / "results.jsonl")) == killed_after:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(tmp_path / "run", on_episode=kill)
+    assert run(tmp_path / "run").new_episodes == 6 - killed_after
+    resumed = read_results(tmp_path / "run" / "results.jsonl")
+    later_groups = ["7_2", "8_0", "8_1", "8_2"]  # groups of two: [7_0 7_1] [7_2 8_0] [8_1 8_2]
+    for episode_id in later_groups:
+        assert _without_wall_time(resumed[episode_id]) == _without_wall_time(reference[episode_id]), episode_id
+
+
 def _step(viewpoint, targets, choice, candidates=(), verified=False, forward=None):
     step = {"viewpoint": viewpoint, "targets": targets, "choice": choice, "verified": verified,
             "candidates": [{"letter": letter, "votes": votes} for letter, votes in candidates]}

@@ -206,7 +206,8 @@ class ShardWorker:
                               bbox=self.data.bbox, batch_episodes=self.settings.batch_episodes,
                               config=self.settings.as_dict(), on_episode=on_record, results_file=path,
                               avoid_revisits=self.settings.avoid_revisits)
-        finished = runner.run_episodes(todo) if todo else 0
+        shard_episodes = [by_id[i] for i in episode_ids]
+        finished = runner.run_episodes(shard_episodes, skip=existing) if todo else 0
         return {
             "shard": self.shard,
             "attempt": self.attempt,

@@ -205,18 +205,34 @@ class EvalRunner:
         done = read_results(self.results_path) if done is None else done
         return [e for e in self.episodes if e.episode_id not in done]
 
-    def run_episodes(self, episodes: Sequence[Episode]) -> int:
-        """Run episodes to completion, appending each finished one; returns the count."""
+    def run_episodes(self, episodes: Sequence[Episode], skip: Iterable[str] = ()) -> int:
+        """Run episodes to completion, appending each finished one; returns the count.
+
+        Lock-step groups are cut from ``episodes`` as given, and only then are the
+        ``skip`` ids (finished before a kill) left out of their groups. So a resumed run
+        puts every unfinished episode in the group it had in the uninterrupted run:
+        only a group the kill fell inside runs with fewer members.
+        """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         _repair_tail(self.results_path)
+        skip = set(skip)
         size = self.batch_episodes or max(1, len(episodes))
         finished = 0
         with open(self.results_path, "a", encoding="utf-8") as sink:
             for start in range(0, len(episodes), size):
-                finished += self._run_group(episodes[start:start + size], sink)
+                group = [e for e in episodes[start:start + size] if e.episode_id not in skip]
+                if group:
+                    finished += self._run_group(group, sink)
         return finished
 
     def _run_group(self, group: Sequence[Episode], sink) -> int:
+        # A group starts from a backend without prompt states kept from earlier groups:
+        # reused states change where a prefill splits, and under bf16 that moves logits
+        # enough to flip near ties, so a resumed run (a fresh process) would part from
+        # the uninterrupted one. Recomputing the shared head once per group costs little.
+        clear_prefix_cache = getattr(self.navigator.backend, "clear_prefix_cache", None)
+        if callable(clear_prefix_cache):
+            clear_prefix_cache()
         env = NavEnv(group, self.graphs, self.observer, avoid_revisits=self.avoid_revisits)
         traces: list[list[dict]] = [[] for _ in group]
         costs: list[dict] = [dict.fromkeys(COST_KEYS, 0.0) for _ in group]
@@ -320,5 +336,5 @@ class EvalRunner:
         current = getattr(self.navigator.backend, "numerics", None)
         if pending and resumed and current:
             warn_on_other_numerics(self.results_path, done.values(), {current}, stacklevel=3)
-        new = self.run_episodes(pending)
+        new = self.run_episodes(self.episodes, skip=done)
         return RunSummary(self.finalize(), new, resumed)

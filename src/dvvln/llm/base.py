@@ -97,6 +97,11 @@ class LLMBackend(Protocol):
         the batch or their order. Backends derive a per-prompt stream, e.g. with
         :func:`prompt_seed`. This is what makes resumed and sharded runs identical to
         one uninterrupted run.
+
+        A backend that keeps prompt states from one call for later ones may offer
+        ``clear_prefix_cache()``: the evaluation runner calls it at the start of every
+        lock-step group, so what a group computes does not depend on the groups before
+        it (reused states change the arithmetic a little, and a resumed run lacks them).
         """
         ...
 
