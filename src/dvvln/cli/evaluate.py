@@ -50,13 +50,22 @@ GreedyCandidateOpt = typer.Option(False, "--greedy-candidate/--sampled-candidate
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
-def _settings(**kw):
+def _settings(*, adapter: str, model: Optional[str], backend: str, annotations: Optional[Path] = None,
+              caption_words: Optional[int] = None, example: Optional[bool] = None, **kw):
+    """EvalSettings from the command options (translated to the settings' terms once,
+    here), with the backend choice recorded for the outputs. An omitted
+    ``caption_words`` keeps the settings' default; 0 means whole captions."""
     from dvvln.eval.setup import EvalSettings
 
+    if caption_words is not None:
+        kw["caption_words"] = caption_words or None
     try:
-        return EvalSettings(**kw)
+        settings = EvalSettings(annotations=str(annotations) if annotations else None,
+                                in_context_example=example, **kw)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
+    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    return settings
 
 
 def _load(data, settings):
@@ -122,13 +131,12 @@ def eval_command(
 ) -> None:
     """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json and per-step traces."""
     options = _backend_options(backend, autocast)
-    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, caption_words=caption_words or None, selector=selector, K=K, P=P, R=R, temperature=temperature,
+    settings = _settings(dataset=dataset, split=split, annotations=annotations, limit=limit, captions=captions,
+                         caption_words=caption_words, selector=selector, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
-                         entities=entities, in_context_example=example, max_new_tokens=max_new_tokens,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
-                         greedy_candidate=greedy_candidate)
-    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+                         entities=entities, example=example, max_new_tokens=max_new_tokens,
+                         avoid_revisits=avoid_revisits, mev_salience=mev_salience, greedy_candidate=greedy_candidate,
+                         adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     if ray is not None:
         from dvvln.eval.distributed import run_sharded
@@ -159,12 +167,12 @@ def ablate_command(
     from dvvln.eval.experiments import ablate
 
     options = _backend_options(backend, autocast)
-    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, caption_words=caption_words or None, K=K, P=P, R=R, temperature=temperature, verify_temperature=verify_temperature,
-                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
-                         greedy_candidate=greedy_candidate)
-    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    settings = _settings(dataset=dataset, split=split, annotations=annotations, limit=limit, captions=captions,
+                         caption_words=caption_words, K=K, P=P, R=R, temperature=temperature,
+                         verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
+                         entities=entities, example=example, avoid_revisits=avoid_revisits,
+                         mev_salience=mev_salience, greedy_candidate=greedy_candidate,
+                         adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
     rows = ablate(llm, eval_data, settings, out, modes=[m.strip() for m in modes.split(",") if m.strip()],
@@ -196,12 +204,12 @@ def sweep_command(
     axes = {"K": _number_list(ks, int, "--Ks"), "P": _number_list(ps, int, "--Ps"),
             "temperature": _number_list(temperatures, float, "--temperatures")}
     options = _backend_options(backend, autocast)
-    settings = _settings(dataset=dataset, split=split, annotations=str(annotations) if annotations else None, limit=limit,
-                         captions=captions, caption_words=caption_words or None, K=4, P=4, R=R, temperature=temperature, verify_temperature=verify_temperature,
-                         seed=seed, batch_episodes=batch_episodes, entities=entities, in_context_example=example,
-                         avoid_revisits=avoid_revisits, mev_salience=mev_salience,
-                         greedy_candidate=greedy_candidate)
-    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
+    settings = _settings(dataset=dataset, split=split, annotations=annotations, limit=limit, captions=captions,
+                         caption_words=caption_words, K=4, P=4, R=R, temperature=temperature,
+                         verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
+                         entities=entities, example=example, avoid_revisits=avoid_revisits,
+                         mev_salience=mev_salience, greedy_candidate=greedy_candidate,
+                         adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
     result = sweep(llm, eval_data, settings, out, ks=axes["K"], ps=axes["P"], temperatures=axes["temperature"],
@@ -257,8 +265,8 @@ def demo_command(
     if not (world / "manifest.json").is_file():
         typer.echo(f"building a synthetic world (seed {seed}) in {world} ...")
         build_world(world, seed, WorldConfig.tiny())
-    settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=1, seed=seed)
-    settings.extra = {"adapter": adapter, "model": "embedded", "backend": "hf"}
+    settings = _settings(dataset="r2r", split="val_unseen", limit=episodes, K=4, P=4, R=1, seed=seed,
+                         adapter=adapter, model="embedded", backend="hf")
     eval_data = _load(world, settings)
     typer.echo(f"loading the embedded model with adapter {adapter!r} ...")
     llm = _backend("hf", None, adapter, None, threads, options)
