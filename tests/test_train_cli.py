@@ -47,6 +47,15 @@ def test_labels_then_train(app, caption_world, tmp_path):  # noqa: F811
     assert config["init"] == str(out / "pretrain" / "adapter") and config["task"] == "cot"
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "--resume" in again.output
+    # over --max-resident-gb the run stops at its first checkpoint with exit code 75; --resume finishes it
+    limited = tmp_path / "limited"
+    args = ["train", "--train", str(labels), "--model", str(model), "--out", str(limited), "--steps", "2",
+            "--save-every", "1", "--no-progress"]
+    stopped = runner.invoke(app, args + ["--max-resident-gb", "0.001"])
+    assert stopped.exit_code == 75 and "--resume" in stopped.output
+    assert not (limited / "adapter").exists()
+    finished = runner.invoke(app, args + ["--resume"])
+    assert finished.exit_code == 0 and (limited / "adapter" / "adapter.safetensors").is_file()
 
 
 def test_bad_records_and_options_give_clear_errors(app, tmp_path):

@@ -190,6 +190,34 @@ def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
     assert [r["loss"] for r in full.history] == [r["loss"] for r in resumed.history]
 
 
+def test_a_memory_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tiny_model, train_file, tmp_path):
+    """Over the limit, training stops right after a checkpoint (so nothing is lost);
+    resuming without the limit ends with the uninterrupted run's weights."""
+    from dvvln.train.trainer import resident_gb
+
+    assert resident_gb() > 0.01
+    settings = dict(steps=6, batch_tokens=700, save_every=2)
+    full = train(_config(tiny_model, train_file, tmp_path / "full", **settings), progress=False, log=lambda _: None)
+    messages = []
+    limited = train(_config(tiny_model, train_file, tmp_path / "part", max_resident_gb=0.001, **settings),
+                    progress=False, log=messages.append)
+    assert limited.stopped_for_memory and limited.steps == 2
+    assert any("stopped at the step-2 checkpoint" in m for m in messages)
+    assert not (tmp_path / "part" / "adapter").exists()
+    resumed = train(_config(tiny_model, train_file, tmp_path / "part", resume=True, **settings),
+                    progress=False, log=lambda _: None)
+    assert not resumed.stopped_for_memory and resumed.steps == 6
+    a = load_file(str(full.adapter / "adapter.safetensors"))
+    b = load_file(str(resumed.adapter / "adapter.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # a generous limit never stops a run, and a limit that is not positive is refused
+    roomy = train(_config(tiny_model, train_file, tmp_path / "roomy", max_resident_gb=1e6, **settings),
+                  progress=False, log=lambda _: None)
+    assert not roomy.stopped_for_memory and roomy.steps == 6
+    with pytest.raises(ValueError, match="max_resident_gb"):
+        _config(tiny_model, train_file, tmp_path / "bad", max_resident_gb=0, **settings)
+
+
 def test_lora_trains_adapters_only_and_reloads(tiny_model, train_file, tmp_path):
     result = train(_config(tiny_model, train_file, tmp_path / "lora", method="lora", lora_r=4, steps=4),
                    progress=False, log=lambda _: None)

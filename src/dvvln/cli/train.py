@@ -13,6 +13,10 @@ import typer
 
 from dvvln.cli.common import DataOption, data_root_or_exit
 
+EXIT_RESUME = 75
+"""`dvvln train`'s exit code when --max-resident-gb stopped it at a checkpoint (EX_TEMPFAIL:
+run it again with --resume)."""
+
 
 def _split_list(value: Optional[str]) -> tuple[str, ...]:
     return tuple(t.strip() for t in value.split(",") if t.strip()) if value else ()
@@ -104,6 +108,10 @@ def train(
     seed: int = typer.Option(0, "--seed", help="Seed of data order and initialisation."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint in --out (same step, same data order)."),
     save_every: int = typer.Option(200, "--save-every", help="Checkpoint every N steps."),
+    max_resident_gb: Optional[float] = typer.Option(
+        None, "--max-resident-gb",
+        help="Stop at the first checkpoint after the process holds more than this many GB, exiting with code 75; "
+             "rerun with --resume to continue (a loop: docs/training.md)."),
     eval_every: int = typer.Option(200, "--eval-every", help="Validation loss every N steps."),
     val_limit: int = typer.Option(256, "--val-limit", help="Validation records used."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N training records (of the chosen tasks)."),
@@ -129,7 +137,7 @@ def train(
             batch_size=batch_size, grad_accum=grad_accum, max_length=max_length, autocast=autocast,
             seed=seed, resume=resume, save_every=save_every, eval_every=eval_every, val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
-            command=command_line(),
+            max_resident_gb=max_resident_gb, command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [
             run_train(config, progress=progress, log=typer.echo)
@@ -138,6 +146,9 @@ def train(
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
     final = results[-1]
+    if final.stopped_for_memory:
+        typer.echo(f"stopped for memory at step {final.steps} in {final.out}; rerun with --resume", err=True)
+        raise typer.Exit(EXIT_RESUME)
     if val_accuracy > 0:
         if val is None:
             typer.echo("error: --val-accuracy needs --val", err=True)

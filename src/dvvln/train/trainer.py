@@ -102,6 +102,9 @@ class TrainConfig:
     device: str = "cpu"
     threads: Optional[int] = None
     resume: bool = False
+    #: stop at the first checkpoint after the process holds more than this (GB); a
+    #: later --resume continues bit for bit (not part of the resume key)
+    max_resident_gb: Optional[float] = None
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -117,6 +120,8 @@ class TrainConfig:
             raise ValueError("epochs must be positive")
         if self.grad_accum < 1:
             raise ValueError("grad_accum must be >= 1")
+        if self.max_resident_gb is not None and self.max_resident_gb <= 0:
+            raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
         self.tasks = tuple(self.tasks)
 
     def resume_key(self) -> dict:
@@ -142,11 +147,29 @@ class TrainResult:
     val_loss: Optional[float]
     tokens_per_second: float
     history: list[dict] = field(default_factory=list)
+    #: the run stopped at a checkpoint because it held more than max_resident_gb
+    stopped_for_memory: bool = False
     model: Any = field(default=None, repr=False)
     tokenizer: Any = field(default=None, repr=False)
 
 
 # -- model ---------------------------------------------------------------------
+
+
+def resident_gb() -> float:
+    """The process's resident memory now (Linux), else its peak so far, in GB.
+
+    Why a limit at all: long CPU runs fragment the heap and grow (docs/training.md,
+    section 3) until the kernel kills them between checkpoints."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as handle:
+            pages = int(handle.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 1e9
+    except (OSError, ValueError, IndexError, AttributeError):
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return peak / 1e9 if sys.platform == "darwin" else peak * 1024 / 1e9
 
 
 def _set_seed(seed: int) -> None:
@@ -518,6 +541,7 @@ def train(
     last_loss = float("nan")
     val_loss: Optional[float] = None
     bar = _progress(progress, total_steps, start_step)
+    stopped_for_memory = False
     try:
         for step in range(start_step, total_steps):
             window = [schedule.micro_batch(step * config.grad_accum + k) for k in range(config.grad_accum)]
@@ -557,6 +581,13 @@ def train(
             if done % config.save_every == 0 or done == total_steps:
                 save_checkpoint(model, optimizer, scheduler, config, done, history, data_hash, adapter_meta)
                 _write_log(out, history)
+                if config.max_resident_gb is not None and done < total_steps:
+                    held = resident_gb()
+                    if held > config.max_resident_gb:
+                        log(f"stopped at the step-{done} checkpoint: the process holds {held:.1f} GB, more than "
+                            f"max_resident_gb={config.max_resident_gb:g}; rerun with --resume to continue")
+                        stopped_for_memory = True
+                        break
             if stop_after is not None and done >= stop_after:
                 break
     finally:
@@ -571,7 +602,7 @@ def train(
         out=out, adapter=adapter, steps=final_step, trainable_parameters=trainable,
         train_examples=len(examples), final_loss=last_loss, val_loss=val_loss,
         tokens_per_second=tokens_done / max(seconds, 1e-9), history=history,
-        model=model, tokenizer=tokenizer,
+        stopped_for_memory=stopped_for_memory, model=model, tokenizer=tokenizer,
     )
 
 
@@ -611,6 +642,8 @@ def train_both(config: TrainConfig, progress: bool = True, log: Callable[[str], 
     pre = replace(config, stage="pretrain", tasks=(), out=str(out / "pretrain"))
     log("stage 1/2: multi-task pretraining (pred, vm, act)")
     first = train(pre, progress=progress, log=log)
+    if first.stopped_for_memory:
+        return [first]
     fine = replace(config, stage="finetune", tasks=(), out=str(out / "finetune"), init=str(first.adapter))
     log("stage 2/2: CoT finetuning")
     second = train(fine, progress=progress, log=log)
