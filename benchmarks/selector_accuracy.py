@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import time
 from collections import defaultdict
@@ -81,7 +82,7 @@ def main() -> None:
     data = load_eval_data(resolve_data_root(args.data), settings)
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     sampler = make_navigator(backend, settings)
-    greedy = make_navigator(backend, EvalSettings(**{**settings.as_dict(), "selector": "greedy", "greedy_candidate": False}))
+    greedy = make_navigator(backend, dataclasses.replace(settings, selector="greedy", greedy_candidate=False))
 
     contexts, experts = [], []
     for episode in data.episodes:

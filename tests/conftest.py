@@ -84,3 +84,12 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="session")
+def tiny_llama(tmp_path_factory) -> Path:
+    """A tiny randomly initialised Llama (seed 0), built once per test session; tests
+    only read it (a module needing another seed or shape builds its own)."""
+    from dvvln.llm.tiny import build_tiny_llama
+
+    return build_tiny_llama(tmp_path_factory.mktemp("tiny-llama") / "model", seed=0)

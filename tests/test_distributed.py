@@ -189,10 +189,8 @@ def world(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory) -> str:
-    from dvvln.llm.tiny import build_tiny_llama
-
-    return str(build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0))
+def tiny_model(tiny_llama) -> str:
+    return str(tiny_llama)  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

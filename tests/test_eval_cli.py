@@ -9,13 +9,12 @@ from dvvln.cli import app
 from dvvln.eval.experiments import ablate, ablation_markdown
 from dvvln.eval.report import build_report
 from dvvln.eval.setup import EvalSettings, load_eval_data, resolve_adapter
-from dvvln.llm.tiny import build_tiny_llama
 from tests.runner_helpers import rule_backend
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+def tiny_model(tiny_llama):
+    return tiny_llama  # tests/conftest.py
 
 
 def _records(run_dir):

@@ -7,7 +7,6 @@ import torch
 
 from dvvln.llm.base import LLMBackend
 from dvvln.llm.hf import HFBackend, common_prefix_length
-from dvvln.llm.tiny import build_tiny_llama
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -20,8 +19,8 @@ PROMPTS = [
 
 
 @pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+def tiny_dir(tiny_llama):
+    return tiny_llama  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

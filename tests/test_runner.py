@@ -102,13 +102,6 @@ def _without_wall_time(record: dict) -> dict:
     return record
 
 
-@pytest.fixture(scope="module")
-def tiny_llama(tmp_path_factory):
-    from dvvln.llm.tiny import build_tiny_llama
-
-    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
-
-
 @pytest.mark.parametrize("killed_after", [1, 2], ids=["inside-a-group", "between-groups"])
 def test_a_resume_keeps_lock_step_groups_and_starts_each_from_a_clear_prefix_store(
         line_world, tmp_path, tiny_llama, killed_after):

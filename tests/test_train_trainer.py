@@ -12,7 +12,6 @@ from safetensors.torch import load_file
 
 from dvvln.agent import prompts
 from dvvln.llm.adapters import load_causal_lm, normbias_parameter_names
-from dvvln.llm.tiny import build_tiny_llama
 from dvvln.train.data import collate, read_records, tokenize_records
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import (
@@ -28,8 +27,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory) -> Path:
-    return build_tiny_llama(tmp_path_factory.mktemp("tiny") / "model", seed=0)
+def tiny_model(tiny_llama) -> Path:
+    return tiny_llama  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -60,12 +60,10 @@ def _settings(*, adapter: str, model: Optional[str], backend: str, annotations: 
     if caption_words is not None:
         kw["caption_words"] = caption_words or None
     try:
-        settings = EvalSettings(annotations=str(annotations) if annotations else None,
-                                in_context_example=example, **kw)
+        return EvalSettings(annotations=str(annotations) if annotations else None, in_context_example=example,
+                            extra={"adapter": adapter, "model": model, "backend": backend}, **kw)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
-    settings.extra = {"adapter": adapter, "model": model, "backend": backend}
-    return settings
 
 
 def _load(data, settings):

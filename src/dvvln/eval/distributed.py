@@ -202,11 +202,11 @@ class ShardWorker:
             if episode_id in existing:
                 on_record(existing[episode_id])
         todo = [by_id[i] for i in episode_ids if i not in existing]
-        runner = _ShardRunner(todo, self.data.graphs, self.data.observer, self.navigator, self.out,
+        shard_episodes = [by_id[i] for i in episode_ids]
+        runner = _ShardRunner(shard_episodes, self.data.graphs, self.data.observer, self.navigator, self.out,
                               bbox=self.data.bbox, batch_episodes=self.settings.batch_episodes,
                               config=self.settings.as_dict(), on_episode=on_record, results_file=path,
                               avoid_revisits=self.settings.avoid_revisits)
-        shard_episodes = [by_id[i] for i in episode_ids]
         finished = runner.run_episodes(shard_episodes, skip=existing) if todo else 0
         return {
             "shard": self.shard,
