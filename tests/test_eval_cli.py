@@ -70,6 +70,13 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     config = json.loads((tmp_path / "variant" / "metrics.json").read_text())["config"]
     assert config["mev_salience"] == "predicted" and config["greedy_candidate"] is True
     assert metrics["config"]["mev_salience"] == "window" and metrics["config"]["greedy_candidate"] is False
+    assert metrics["config"]["option_order"] is None  # a bare model: the default lettering, any accepted
+    # the choice reaches the run's config (how it letters: test_observations, and below)
+    straight = [str(tmp_path / "straight") if a == str(out) else a for a in args] + ["--option-order", "straight-first"]
+    assert CliRunner().invoke(app, straight).exit_code == 0
+    assert json.loads((tmp_path / "straight" / "metrics.json").read_text())["config"]["option_order"] == "straight-first"
+    wrong = CliRunner().invoke(app, args[:-2] + ["--seed", "3", "--option-order", "nearest"])
+    assert wrong.exit_code == 2 and "unknown option order 'nearest'" in wrong.output
     wrong = CliRunner().invoke(app, args[:-2] + ["--seed", "3", "--mev-salience", "nearest"])
     assert wrong.exit_code == 2 and "unknown MEV salience 'nearest'" in wrong.output
     served = CliRunner().invoke(app, args[:-2] + ["--backend", "openai", "--autocast", "off"])
@@ -80,6 +87,27 @@ def test_unknown_adapter_is_clear():
     with pytest.raises(FileNotFoundError, match="neither a directory nor a shipped adapter"):
         resolve_adapter("no-such-adapter")
     assert resolve_adapter("none") is None
+
+
+def test_evaluation_letters_options_the_way_the_adapter_was_trained(line_world, tmp_path):
+    import shutil
+
+    from dvvln.cli.evaluate import _settings
+
+    assert _settings(adapter="world", model=None, backend="hf").option_order == "left-to-right"  # records none
+    assert _settings(adapter="none", model=None, backend="hf").option_order is None
+    trained = tmp_path / "straight-adapter"
+    shutil.copytree(resolve_adapter("world"), trained)
+    config = json.loads((trained / "adapter_config.json").read_text())
+    (trained / "adapter_config.json").write_text(json.dumps(dict(config, option_order="straight-first")))
+    settings = _settings(adapter=str(trained), model=None, backend="hf")
+    assert settings.option_order == "straight-first"
+    assert _settings(adapter=str(trained), model=None, backend="hf", option_order="left-to-right").option_order == "left-to-right"
+    data = load_eval_data(line_world, settings)
+    assert data.observer.order == "straight-first"
+    graph = data.graphs.get("scanA")
+    # at B facing east: E ahead comes first, then the left turn to C, then the right turn to A
+    assert [o.viewpoint for o in data.observer.observe(graph, "B", 1.5707963).options] == [None, "E", "C", "A"]
 
 
 def test_a_world_folder_does_not_shadow_the_shipped_adapter(tmp_path, monkeypatch):

@@ -81,6 +81,25 @@ def test_observation_options_navgpt(line_world):
     assert full.options[1].caption == "sector 0 view"
 
 
+def test_straight_first_letters_the_move_closest_to_the_heading_b(line_world):
+    _navgpt(line_world, "scanA", {"B": [f"sector {i} view." for i in range(8)]})
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    # at B facing east: E ahead, C to the left (-90 deg), A to the right (+90 deg)
+    left_to_right = ObservationBuilder(NavGPTCaptions(line_world)).observe(graph, "B", heading=math.pi / 2)
+    straight = ObservationBuilder(NavGPTCaptions(line_world), order="straight-first").observe(graph, "B", heading=math.pi / 2)
+    assert [o.viewpoint for o in left_to_right.options] == [None, "C", "E", "A"]
+    # smallest turn first; the two 90-degree turns tie on size and go left before right
+    assert [o.viewpoint for o in straight.options] == [None, "E", "C", "A"]
+    assert [o.text for o in straight.options] == [
+        "A. stop", "B. go forward to <sector 2 view>", "C. turn left to <sector 0 view>", "D. turn right to <sector 4 view>",
+    ]
+    assert (left_to_right.order, straight.order) == ("left-to-right", "straight-first")
+    # the same moves with the same words, only lettered differently
+    assert sorted(o.action_text for o in straight.options) == sorted(o.action_text for o in left_to_right.options)
+    with pytest.raises(ValueError, match="unknown option order 'nearest'"):
+        ObservationBuilder(NavGPTCaptions(line_world), order="nearest")
+
+
 def test_missing_captions_are_counted(line_world):
     _navgpt(line_world, "scanA", {"B": [f"s{i}" for i in range(8)]})
     graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")

@@ -113,6 +113,39 @@ def test_labels_follow_the_reference_path(caption_world, spacy_extractor):
     assert builder.stats.steps == 7 and builder.stats.skipped_episodes == 0
 
 
+def test_straight_first_labels_letter_the_expert_move_by_turn_size(tmp_path, spacy_extractor):
+    """At S facing north, L is a wide left turn (-80 deg) and R a slight right (+10
+    deg): left-to-right letters L first, straight-first letters R first. The labels
+    must follow, each naming its order."""
+    root = tmp_path / "fork"
+    nodes = {"S": (0.0, 0.0, 1.5), "L": (2 * math.sin(math.radians(-80)), 2 * math.cos(math.radians(-80)), 1.5),
+             "R": (2 * math.sin(math.radians(10)), 2 * math.cos(math.radians(10)), 1.5)}
+    write_connectivity(connectivity_dir(root), "scanF", nodes, [("S", "L"), ("S", "R")])
+    (connectivity_dir(root) / "scans.txt").write_text("scanF\n")
+    folder = root / "NavGPT" / "observations_list_summarized"
+    folder.mkdir(parents=True)
+    (folder / "scanF.json").write_text(json.dumps({"S": _sectors(s0="a kitchen with a sofa", s6="a bathroom"),
+                                                  "R": _sectors(), "L": _sectors()}))
+    (root / "R2R").mkdir()
+    (root / "R2R" / "R2R_train.json").write_text(json.dumps([{
+        "scan": "scanF", "path_id": 1, "path": ["S", "R"], "heading": 0.0, "distance": 2.0,
+        "instructions": ["Walk ahead into the kitchen and stop by the sofa."]}]))
+    episodes = load_episodes(root, "r2r", "train")
+    by_order = {}
+    for order in ("left-to-right", "straight-first"):
+        builder = LabelBuilder(GraphStore(connectivity_dir(root)), ObservationBuilder(NavGPTCaptions(root), order=order),
+                               spacy_extractor, LexicalMatcher())
+        by_order[order] = [r for r in builder.records(episodes) if r["task"] == "cot" and r["step"] == 0][0]
+    plain, straight = by_order["left-to-right"], by_order["straight-first"]
+    assert prompts.prompt_observation_options(plain["prompt"]) == [
+        "A. stop", "B. turn left to <a bathroom>", "C. go forward to <a kitchen with a sofa>"]
+    assert prompts.prompt_observation_options(straight["prompt"]) == [
+        "A. stop", "B. go forward to <a kitchen with a sofa>", "C. turn left to <a bathroom>"]
+    assert (plain["gt_letter"], straight["gt_letter"]) == ("C", "B")
+    assert straight["target"].endswith("Action: B.") and straight["directions"] == ["stop", "go forward", "turn left"]
+    assert (plain["option_order"], straight["option_order"]) == ("left-to-right", "straight-first")
+
+
 def test_gt_letter_is_the_env_option_of_the_next_viewpoint(caption_world):
     graphs = GraphStore(connectivity_dir(caption_world))
     observations = ObservationBuilder(NavGPTCaptions(caption_world))

@@ -90,6 +90,7 @@ def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
     assert meta["base_model"] == str(Path(tiny_model).resolve()) and meta["seed"] == 0
     assert meta["in_context_example"] is False  # evaluation builds its prompts the same way
     assert "tfv_prompt" not in meta  # no TFV records, nothing to record
+    assert meta["option_order"] == "left-to-right"  # records from before the field: the old lettering
 
 
 def test_evaluation_prompts_follow_the_adapter():
@@ -139,6 +140,40 @@ def test_an_adapter_trained_on_the_earlier_tfv_prompt_is_flagged(tiny_model, tra
         make_navigator(earlier, EvalSettings(selector="greedy"))  # no TFV in greedy: nothing to say
         make_navigator(earlier, EvalSettings(selector="mev"))
         make_navigator(SimpleNamespace(adapter="new", adapter_config=meta), EvalSettings(selector="dual"))
+
+
+def test_the_adapter_records_its_option_order_and_evaluation_follows_it(tiny_model, train_file, tmp_path):
+    from types import SimpleNamespace
+
+    from dvvln.env.errors import DataFormatError
+    from dvvln.env.observations import Observation, Option
+    from dvvln.eval.setup import EvalSettings, adapter_option_order, make_navigator, option_order_for
+
+    records = [dict(json.loads(line), option_order="straight-first") for line in Path(train_file).read_text().splitlines()]
+    straight = tmp_path / "straight.jsonl"
+    write_jsonl(records, straight)
+    result = train(_config(tiny_model, straight, tmp_path / "run", steps=1), progress=False, log=lambda _: None)
+    meta = json.loads((result.adapter / "adapter_config.json").read_text())
+    assert meta["option_order"] == "straight-first"
+    assert adapter_option_order(str(result.adapter)) == "straight-first"
+    assert adapter_option_order("none") is None
+    backend = SimpleNamespace(adapter=str(result.adapter), adapter_config=meta)
+    assert option_order_for(backend, EvalSettings()) == "straight-first"
+    assert option_order_for(SimpleNamespace(adapter_config=None), EvalSettings()) is None  # a bare model takes any
+    assert option_order_for(backend, EvalSettings(option_order="left-to-right")) == "left-to-right"  # explicit wins
+    navigator = make_navigator(backend, EvalSettings(selector="greedy"))
+    lettered_the_old_way = Observation("scan", "vp", 0.0, [Option("A", None, "stop", "")], order="left-to-right")
+    with pytest.raises(ValueError, match="episode e1 step 0: options are lettered left-to-right, but the model was "
+                                         "trained on straight-first"):
+        navigator.decide([navigator.context("e1", 0, "Walk ahead.", lettered_the_old_way, [])])
+    with pytest.raises(ValueError, match="unknown option order"):
+        EvalSettings(option_order="random")
+
+    mixed = tmp_path / "mixed.jsonl"
+    write_jsonl(records[:7] + [dict(records[7], option_order="left-to-right")], mixed)  # two cot records
+    with pytest.raises(DataFormatError, match=r"mixed.jsonl, record line 8 \(1 step 0\), field 'option_order': "
+                                              r"option order 'left-to-right', but line 4 has 'straight-first'"):
+        train(_config(tiny_model, mixed, tmp_path / "mixed-run", steps=1), progress=False, log=lambda _: None)
 
 
 def test_reloaded_adapter_reproduces_trained_logits(tiny_model, train_file, tmp_path):

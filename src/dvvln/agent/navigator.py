@@ -33,6 +33,9 @@ class NavigatorConfig:
     #: make the first of the K candidates the temperature-0 decode and sample K - 1;
     #: off is the paper's K samples. Ties then go to the direct prediction.
     greedy_candidate: bool = False
+    #: the option order the model was trained on (env.observations.OPTION_ORDERS);
+    #: observations lettered another way are refused. None accepts any order.
+    option_order: Optional[str] = None
 
 
 @dataclass
@@ -93,7 +96,14 @@ class Navigator:
         if not contexts:
             return []
         selector = self.selector
+        expected = self.config.option_order
         for context in contexts:
+            if expected is not None and context.observation.order != expected:
+                raise ValueError(
+                    f"episode {context.episode_id} step {context.step}: options are lettered {context.observation.order}, "
+                    f"but the model was trained on {expected} (build observations with that order, e.g. "
+                    "EvalSettings(option_order=...))"
+                )
             context.navigation_prompt = self.prompt(context)
         prompts = [c.navigation_prompt for c in contexts]
         greedy_first = self.config.greedy_candidate and selector.samples > 1 and selector.temperature > 0

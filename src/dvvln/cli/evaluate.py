@@ -47,6 +47,9 @@ SalienceOpt = typer.Option("window", "--mev-salience",
 GreedyCandidateOpt = typer.Option(False, "--greedy-candidate/--sampled-candidates",
                                   help="Make the first of the K candidates the temperature-0 decode (K - 1 sampled); "
                                        "the paper samples all K.")
+OptionOrderOpt = typer.Option(None, "--option-order",
+                              help="How moves are lettered: left-to-right or straight-first (default: the order the "
+                                   "adapter was trained on, recorded in its config; left-to-right without one).")
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
 
 
@@ -54,11 +57,17 @@ def _settings(*, adapter: str, model: Optional[str], backend: str, annotations: 
               caption_words: Optional[int] = None, example: Optional[bool] = None, **kw):
     """EvalSettings from the command options (translated to the settings' terms once,
     here), with the backend choice recorded for the outputs. An omitted
-    ``caption_words`` keeps the settings' default; 0 means whole captions."""
-    from dvvln.eval.setup import EvalSettings
+    ``caption_words`` keeps the settings' default; 0 means whole captions; an omitted
+    ``option_order`` is the adapter's."""
+    from dvvln.eval.setup import EvalSettings, adapter_option_order
 
     if caption_words is not None:
         kw["caption_words"] = caption_words or None
+    if kw.get("option_order") is None:
+        try:
+            kw["option_order"] = adapter_option_order(adapter)
+        except (FileNotFoundError, ValueError) as error:
+            raise typer.BadParameter(str(error)) from error
     try:
         return EvalSettings(annotations=str(annotations) if annotations else None, in_context_example=example,
                             extra={"adapter": adapter, "model": model, "backend": backend}, **kw)
@@ -124,6 +133,7 @@ def eval_command(
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
     example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
     avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
+    option_order: Optional[str] = OptionOrderOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -134,7 +144,7 @@ def eval_command(
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, max_new_tokens=max_new_tokens,
                          avoid_revisits=avoid_revisits, mev_salience=mev_salience, greedy_candidate=greedy_candidate,
-                         adapter=adapter, model=model, backend=backend)
+                         option_order=option_order, adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     if ray is not None:
         from dvvln.eval.distributed import run_sharded
@@ -160,6 +170,7 @@ def ablate_command(
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
     autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
+    option_order: Optional[str] = OptionOrderOpt,
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
@@ -169,7 +180,7 @@ def ablate_command(
                          caption_words=caption_words, K=K, P=P, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, avoid_revisits=avoid_revisits,
-                         mev_salience=mev_salience, greedy_candidate=greedy_candidate,
+                         mev_salience=mev_salience, greedy_candidate=greedy_candidate, option_order=option_order,
                          adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
@@ -195,6 +206,7 @@ def sweep_command(
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
     autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
+    option_order: Optional[str] = OptionOrderOpt,
 ) -> None:
     """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
@@ -206,7 +218,7 @@ def sweep_command(
                          caption_words=caption_words, K=4, P=4, R=R, temperature=temperature,
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, avoid_revisits=avoid_revisits,
-                         mev_salience=mev_salience, greedy_candidate=greedy_candidate,
+                         mev_salience=mev_salience, greedy_candidate=greedy_candidate, option_order=option_order,
                          adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)

@@ -238,6 +238,23 @@ def option_letter(index: int) -> str:
     return letters[index // 26 - 1] + letters[index % 26]
 
 
+OPTION_ORDERS = ("left-to-right", "straight-first")
+"""How moves are lettered after ``A. stop``. left-to-right: as the agent faces, from
+its left round to its right. straight-first: by how far a move turns from straight
+ahead, so ``B`` is the move closest to the current heading (the paper's example puts
+``B. go forward`` first). The two carry the same information; they differ in where a
+model finds the forward prior (R2R's expert takes the smallest-turn move at 56% of
+steps), so an adapter records the order it was trained on."""
+
+DEFAULT_OPTION_ORDER = "left-to-right"
+
+
+def check_option_order(order: str) -> str:
+    if order not in OPTION_ORDERS:
+        raise ValueError(f"unknown option order {order!r}: choose from {', '.join(OPTION_ORDERS)}")
+    return order
+
+
 @dataclass
 class Option:
     letter: str
@@ -273,6 +290,8 @@ class Observation:
     heading: float
     options: list[Option]
     missing_captions: int = 0
+    #: how the moves were lettered (:data:`OPTION_ORDERS`); an adapter learns one
+    order: str = DEFAULT_OPTION_ORDER
 
     def option(self, letter: str) -> Optional[Option]:
         letter = letter.strip().upper()
@@ -314,14 +333,16 @@ class ObservationBuilder:
 
     ``max_caption_words`` shortens option captions (None keeps them whole); training
     labels and evaluation must use the same value, which is why both default to
-    :data:`DEFAULT_CAPTION_WORDS`.
+    :data:`DEFAULT_CAPTION_WORDS`. ``order`` letters the moves (:data:`OPTION_ORDERS`);
+    likewise it must be the order the adapter was trained on.
     """
 
     def __init__(self, captions: CaptionSource, objects: Optional[NavGPTObjects] = None,
-                 max_caption_words: Optional[int] = None):
+                 max_caption_words: Optional[int] = None, order: str = DEFAULT_OPTION_ORDER):
         self.captions = captions
         self.objects = objects
         self.max_caption_words = max_caption_words
+        self.order = check_option_order(order)
         self.counts: Counter = Counter()
 
     def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True,
@@ -344,8 +365,11 @@ class ObservationBuilder:
                 absolute, elevation = graph.heading_elevation(viewpoint, neighbour)
                 relative = wrap_angle(absolute - heading)
                 moves.append((relative, neighbour, absolute, elevation))
-            # left to right as the agent faces; ties broken by id for determinism
-            moves.sort(key=lambda m: (round(m[0], 9), m[1]))
+            # ties broken by id for determinism
+            if self.order == "straight-first":
+                moves.sort(key=lambda m: (round(abs(m[0]), 9), round(m[0], 9), m[1]))
+            else:  # left to right as the agent faces
+                moves.sort(key=lambda m: (round(m[0], 9), m[1]))
             for k, (relative, neighbour, absolute, elevation) in enumerate(moves, start=1):
                 text = self.captions.caption(graph.scan, viewpoint, absolute, elevation)
                 caption_missing = text is None
@@ -365,7 +389,7 @@ class ObservationBuilder:
         self.counts["observations"] += 1
         self.counts["options"] += len(options) - 1
         self.counts["missing_captions"] += missing
-        return Observation(graph.scan, viewpoint, heading, options, missing_captions=missing)
+        return Observation(graph.scan, viewpoint, heading, options, missing_captions=missing, order=self.order)
 
 
 def options_text(options: Sequence[Option]) -> str:

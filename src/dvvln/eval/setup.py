@@ -16,7 +16,14 @@ from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import DEFAULT_CAPTION_WORDS, NavGPTObjects, ObservationBuilder, caption_source
+from dvvln.env.observations import (
+    DEFAULT_CAPTION_WORDS,
+    DEFAULT_OPTION_ORDER,
+    NavGPTObjects,
+    ObservationBuilder,
+    caption_source,
+    check_option_order,
+)
 from dvvln.llm.base import LLMBackend
 
 ADAPTERS_DIR = Path(__file__).resolve().parent.parent / "adapters"
@@ -82,11 +89,16 @@ class EvalSettings:
     mev_salience: str = "window"
     #: the first candidate is the temperature-0 decode (K - 1 sampled); off is the paper's K samples
     greedy_candidate: bool = False
+    #: how moves are lettered (env.observations.OPTION_ORDERS); None follows the
+    #: adapter's recorded order (left-to-right for adapters that record none)
+    option_order: Optional[str] = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.mev_salience not in SALIENCE_RULES:
             raise ValueError(f"unknown MEV salience {self.mev_salience!r}: choose from {', '.join(SALIENCE_RULES)}")
+        if self.option_order is not None:
+            check_option_order(self.option_order)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -107,7 +119,8 @@ def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
         episodes = episodes[: settings.limit]
     graphs = GraphStore(layout.connectivity_dir(root))
     observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root),
-                                  max_caption_words=settings.caption_words or None)
+                                  max_caption_words=settings.caption_words or None,
+                                  order=settings.option_order or DEFAULT_OPTION_ORDER)
     bbox = BBoxIndex(layout.bbox_dir(root)) if settings.dataset == "reverie" else None
     return EvalData(root, episodes, graphs, observer, bbox)
 
@@ -132,6 +145,30 @@ def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
     return bool(adapter_config.get("in_context_example", False))
 
 
+def adapter_option_order(adapter: Optional[str]) -> Optional[str]:
+    """The option order an adapter (name or path) was trained on; None without one."""
+    path = resolve_adapter(adapter)
+    if path is None:
+        return None
+    from dvvln.llm.adapters import read_adapter_config
+
+    return _option_order_of(read_adapter_config(path))
+
+
+def _option_order_of(adapter_config: Optional[dict]) -> Optional[str]:
+    if adapter_config is None:
+        return None
+    return adapter_config.get("option_order", DEFAULT_OPTION_ORDER)
+
+
+def option_order_for(backend: LLMBackend, settings: EvalSettings) -> Optional[str]:
+    """The order the navigator expects: the settings', else the adapter's; None (any)
+    for a bare model or a server whose adapter we cannot see."""
+    if settings.option_order is not None:
+        return settings.option_order
+    return _option_order_of(getattr(backend, "adapter_config", None))
+
+
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
                              temperature=settings.temperature, verify_temperature=settings.verify_temperature,
@@ -144,7 +181,8 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
                       "written by this version (`dvvln labels ... --verifier`)", stacklevel=2)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
                              in_context_example=prompt_example_for(backend, settings), seed=settings.seed,
-                             greedy_candidate=settings.greedy_candidate)
+                             greedy_candidate=settings.greedy_candidate,
+                             option_order=option_order_for(backend, settings))
     return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
 
 

@@ -21,6 +21,7 @@ import torch
 
 from dvvln.agent.prompts import FINETUNE_TASKS, PRETRAIN_TASKS, TASKS, VERIFIER_TASKS
 from dvvln.env.errors import DataFormatError
+from dvvln.env.observations import DEFAULT_OPTION_ORDER, OPTION_ORDERS
 
 IGNORE_INDEX = -100
 
@@ -44,6 +45,25 @@ def tasks_for(stage: str, tasks: Optional[Sequence[str]] = None) -> tuple[str, .
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}: expected one of {sorted(STAGES)}")
     return STAGES[stage]
+
+
+def records_option_order(records: Sequence[dict], source: Path | str) -> str:
+    """The one option order a training set was lettered in (``dvvln labels
+    --option-order``); records written before the field existed are left-to-right. A
+    set mixing orders would teach the letters nothing, so it is refused."""
+    found: Optional[tuple[str, dict]] = None
+    for record in records:
+        order = record.get("option_order", DEFAULT_OPTION_ORDER)
+        where = f"line {record.get('_line', '?')} ({record.get('episode_id', '?')} step {record.get('step', '?')})"
+        if order not in OPTION_ORDERS:
+            raise DataFormatError(f"unknown option order {order!r} (expected one of {', '.join(OPTION_ORDERS)})",
+                                  file=source, record=where, field="option_order")
+        if found is None:
+            found = (order, record)
+        elif order != found[0]:
+            raise DataFormatError(f"option order {order!r}, but line {found[1].get('_line', '?')} has {found[0]!r}: "
+                                  "one training set must use one order", file=source, record=where, field="option_order")
+    return found[0] if found else DEFAULT_OPTION_ORDER
 
 
 def read_records(path: Path | str, tasks: Optional[Iterable[str]] = None, limit: Optional[int] = None) -> list[dict]:

@@ -245,6 +245,7 @@ class LabelBuilder:
             "landmark_source": step.landmark_source,
             "n_options": len(step.observation.options),
             "directions": [o.direction for o in step.observation.options],
+            "option_order": step.observation.order,
         }
 
     def navigation_records(self, step: StepLabel) -> list[dict]:

@@ -52,6 +52,7 @@ from dvvln.train.data import (
     collate,
     plan_batches,
     read_records,
+    records_option_order,
     tasks_for,
     tokenize_records,
 )
@@ -503,6 +504,8 @@ def train(
     tfv_prompts = [r.get("prompt", "") for r in records if r.get("task") == "tfv"]
     if tfv_prompts:
         adapter_meta["tfv_prompt"] = tfv_prompt_style(tfv_prompts[0])
+    # ... and how its options were lettered
+    adapter_meta["option_order"] = records_option_order(records, config.train)
     model, tokenizer, trainable = prepare_model(config)
     log(f"trainable parameters: {trainable:,} ({config.method})")
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
