@@ -43,8 +43,9 @@ def test_eval_with_embedded_model_and_world_adapter(tiny_world, tmp_path):
 
 @pytest.mark.realdata
 def test_r2r_adapter_navigates_real_r2r(real_data, tmp_path):
-    """The shipped r2r adapter on real R2R val_seen: its prompts carry no example
-    (as in training), every sample parses, and the run writes its files."""
+    """The shipped r2r adapter on real R2R val_seen: its prompts carry no example and
+    its options are lettered straight-first (as in training), every sample parses,
+    and the run writes its files."""
     assert "r2r" in shipped_adapters()
     out = tmp_path / "greedy"
     result = CliRunner().invoke(app, [
@@ -56,5 +57,9 @@ def test_r2r_adapter_navigates_real_r2r(real_data, tmp_path):
     assert metrics["episodes"] == 2
     assert metrics["navigator_counts"].get("samples_unparsable", 0) == 0
     assert metrics["config"]["in_context_example"] is None  # resolved from the adapter: no example
+    assert metrics["config"]["option_order"] == "straight-first"  # resolved from the adapter's config
     record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
     assert record["steps"][0]["samples"][0].strip().startswith("Prediction:")
+    # lettered as it was trained: B is always the smallest turn, the forward rule's pick
+    steps = [s for line in (out / "results.jsonl").read_text().splitlines() for s in json.loads(line)["steps"]]
+    assert all(s["forward"] == "B" for s in steps if len(s["options"]) > 1)
