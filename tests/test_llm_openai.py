@@ -174,3 +174,25 @@ def test_serve_command_in_a_subprocess(tiny_dir, local):
         process.terminate()
         process.wait(timeout=30)
         process.stderr.close()
+
+
+def test_a_served_adapter_lends_its_prompt_settings_to_the_client(server_factory):
+    """`--backend openai --adapter r2r` against a server of the merged adapter: the
+    weights stay on the server, but prompts and lettering follow the adapter's config."""
+    from dvvln.eval.setup import EvalSettings, make_backend, make_navigator, prompt_example_for
+
+    server = server_factory()
+    plain = make_backend("openai", base_url=server.url)
+    served = make_backend("openai", base_url=server.url, adapter="r2r")
+    try:
+        assert getattr(plain, "adapter_config", None) is None
+        assert served.adapter_config["option_order"] == "straight-first"
+        settings = EvalSettings(selector="greedy")
+        assert prompt_example_for(plain, settings) is True  # a bare model needs the example
+        assert prompt_example_for(served, settings) is False  # the r2r adapter was trained without it
+        assert make_navigator(served, settings).config.option_order == "straight-first"
+        assert make_navigator(plain, settings).config.option_order is None
+        assert served.generate(PROMPTS[:2], n=1, max_new_tokens=3) == plain.generate(PROMPTS[:2], n=1, max_new_tokens=3)
+    finally:
+        plain.close()
+        served.close()

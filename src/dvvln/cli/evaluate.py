@@ -14,7 +14,8 @@ from dvvln.cli.common import DataOption, data_root_or_exit
 from dvvln.cli.model import parse_autocast
 
 SelectorOpt = typer.Option("dual", "--selector", help="greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive.")
-AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world, r2r), an adapter directory from dvvln train, or none.")
+AdapterOpt = typer.Option("none", "--adapter", help="Shipped adapter name (world, r2r), an adapter directory from dvvln train, or none; "
+                          "with --backend openai, the adapter the server serves merged (its prompt settings apply).")
 ModelOpt = typer.Option(None, "--model", help="Model directory or GGUF file (default: the embedded SmolLM2-135M); the model name for --backend openai.")
 BackendOpt = typer.Option("hf", "--backend", help="hf (local transformers), vllm (in-process vLLM, the [vllm] extra) or openai (any OpenAI-compatible server, e.g. vllm serve).")
 BaseUrlOpt = typer.Option(None, "--base-url", help="Server URL for --backend openai, e.g. http://127.0.0.1:8000/v1.")

@@ -190,7 +190,8 @@ def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optiona
                  base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
     """Backends by name: ``hf`` (local transformers, default the embedded SmolLM2),
     ``vllm`` (in-process vLLM, optional extra) and ``openai`` (any OpenAI-compatible
-    server: vLLM serve, SGLang, llama.cpp, dvvln serve)."""
+    server: vLLM serve, SGLang, llama.cpp, dvvln serve). With ``openai`` an adapter
+    names what the server serves merged: only its prompt settings are used."""
     adapter_path = resolve_adapter(adapter)
     if kind == "hf":
         from dvvln.llm.hf import HFBackend
@@ -201,7 +202,15 @@ def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optiona
 
         if base_url is None:
             raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
-        return OpenAICompatBackend(base_url=base_url, model=model or "default", **options)
+        backend = OpenAICompatBackend(base_url=base_url, model=model or "default", **options)
+        if adapter_path is not None:
+            # the server holds the weights (e.g. `dvvln model merge` of this adapter); its
+            # config still says how the model was trained to be prompted
+            from dvvln.llm.adapters import read_adapter_config
+
+            backend.adapter = str(adapter_path)
+            backend.adapter_config = read_adapter_config(adapter_path)
+        return backend
     if kind == "vllm":
         from dvvln.llm.vllm_backend import VLLMBackend
 
