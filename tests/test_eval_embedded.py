@@ -63,3 +63,22 @@ def test_r2r_adapter_navigates_real_r2r(real_data, tmp_path):
     # lettered as it was trained: B is always the smallest turn, the forward rule's pick
     steps = [s for line in (out / "results.jsonl").read_text().splitlines() for s in json.loads(line)["steps"]]
     assert all(s["forward"] == "B" for s in steps if len(s["options"]) > 1)
+
+
+def test_demo_command_runs_the_ablation_and_writes_the_report(tmp_path):
+    """`dvvln demo`, the README's first command, on a smaller slice: it builds its
+    world, loads the embedded model with the world adapter, prints the table and
+    writes the report; a second run reuses the world and the finished episodes."""
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--episodes", "1", "--modes", "greedy,dual", "--threads", "2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "building a synthetic world" in result.output and "synthetic world val_unseen: 1 episodes" in result.output
+    assert (out / "world" / "manifest.json").is_file() and (out / "ablation" / "report.html").is_file()
+    rows = {r["mode"]: r for r in json.loads((out / "ablation" / "ablation.json").read_text())["rows"]}
+    assert set(rows) == {"greedy", "dual"} and all(r["episodes"] == 1 for r in rows.values())
+    before = (out / "ablation" / "dual" / "results.jsonl").read_text()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert "building a synthetic world" not in again.output
+    assert (out / "ablation" / "dual" / "results.jsonl").read_text() == before
