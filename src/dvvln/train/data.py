@@ -51,18 +51,21 @@ def records_option_order(records: Sequence[dict], source: Path | str) -> str:
     """The one option order a training set was lettered in (``dvvln labels
     --option-order``); records written before the field existed are left-to-right. A
     set mixing orders would teach the letters nothing, so it is refused."""
+    def where(record: dict) -> str:
+        return f"line {record.get('_line', '?')} ({record.get('episode_id', '?')} step {record.get('step', '?')})"
+
     found: Optional[tuple[str, dict]] = None
     for record in records:
         order = record.get("option_order", DEFAULT_OPTION_ORDER)
-        where = f"line {record.get('_line', '?')} ({record.get('episode_id', '?')} step {record.get('step', '?')})"
         if order not in OPTION_ORDERS:
             raise DataFormatError(f"unknown option order {order!r} (expected one of {', '.join(OPTION_ORDERS)})",
-                                  file=source, record=where, field="option_order")
+                                  file=source, record=where(record), field="option_order")
         if found is None:
             found = (order, record)
         elif order != found[0]:
             raise DataFormatError(f"option order {order!r}, but line {found[1].get('_line', '?')} has {found[0]!r}: "
-                                  "one training set must use one order", file=source, record=where, field="option_order")
+                                  "one training set must use one order", file=source, record=where(record),
+                                  field="option_order")
     return found[0] if found else DEFAULT_OPTION_ORDER
 
 
