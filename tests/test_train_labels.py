@@ -182,6 +182,40 @@ def test_verifier_records_are_an_explicit_option(caption_world, spacy_extractor)
     assert again == records
 
 
+def test_adjacent_tfv_negatives_are_the_options_lettered_next_to_the_expert(caption_world, spacy_extractor):
+    episodes = load_episodes(caption_world, "r2r", "train")
+    config = LabelConfig(verifier=True, tfv_negatives=2, tfv_negative_pick="adjacent", seed=3)
+    records = list(_builder(caption_world, spacy_extractor, config=config).records(episodes))
+    cot = {(r["episode_id"], r["step"]): r for r in records if r["task"] == "cot"}
+    wrong: dict[tuple, list[str]] = {}
+    for r in records:
+        if r["task"] == "tfv" and not r["label"]:
+            wrong.setdefault((r["episode_id"], r["step"]), []).append(r["candidate_letter"])
+    assert set(wrong) == set(cot)
+    seen_middle = False
+    for key, step in cot.items():
+        letters = [line.split(".")[0] for line in prompts.prompt_observation_options(step["prompt"])]
+        expert = letters.index(step["gt_letter"])
+        by_distance = sorted((l for l in letters if l != step["gt_letter"]),
+                             key=lambda l: (abs(letters.index(l) - expert), letters.index(l)))
+        assert wrong[key] == by_distance[:2]
+        if step["gt_letter"] == "A":
+            assert wrong[key][0] == "B"
+        elif expert + 1 < len(letters):
+            seen_middle = True
+            assert wrong[key] == [letters[expert - 1], letters[expert + 1]]
+    assert seen_middle
+    # random picks differ somewhere, and the same seed gives the same records
+    plain = LabelConfig(verifier=True, tfv_negatives=2, seed=3)
+    random_wrong = [(r["episode_id"], r["step"], r["candidate_letter"])
+                    for r in _builder(caption_world, spacy_extractor, config=plain).records(episodes)
+                    if r["task"] == "tfv" and not r["label"]]
+    assert random_wrong != [(k[0], k[1], l) for k, ls in wrong.items() for l in ls]
+    assert list(_builder(caption_world, spacy_extractor, config=config).records(episodes)) == records
+    with pytest.raises(ValueError, match="tfv_negative_pick"):
+        LabelConfig(verifier=True, tfv_negative_pick="nearest")
+
+
 def test_landmark_mev_records_mask_the_step_landmark_with_wrong_actions(caption_world, spacy_extractor):
     episodes = load_episodes(caption_world, "r2r", "train")
     config = LabelConfig(verifier=True, tfv_negatives=2, mev_mask="landmark", seed=3)

@@ -40,6 +40,7 @@ def labels(
     verifier: bool = typer.Option(False, "--verifier/--no-verifier", help="Also write TFV and MEV verifier training records (off in the paper's setup)."),
     tfv_negatives: int = typer.Option(1, "--tfv-negatives", help="Wrong candidates per step for TFV (False examples)."),
     mev_entities: int = typer.Option(1, "--mev-entities", help="Masked entities per step for MEV."),
+    tfv_negative_pick: str = typer.Option("random", "--tfv-negative-pick", help="TFV False records for: random wrong options, or adjacent (the options lettered next to the expert's, which is what sampled candidates compete with)."),
     mev_mask: str = typer.Option("random", "--mev-mask", help="MEV records mask: random (any instruction entity, expert action) or landmark (the step's landmark, plus wrong actions naming what they lead to)."),
     in_context_example: bool = typer.Option(False, "--example/--no-example", help="Put the in-context example into cot prompts (longer, slower training)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
@@ -60,7 +61,8 @@ def labels(
     try:
         config = LabelConfig(
             tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
-            mev_entities=mev_entities, mev_mask=mev_mask, in_context_example=in_context_example, seed=seed,
+            mev_entities=mev_entities, mev_mask=mev_mask, tfv_negative_pick=tfv_negative_pick,
+            in_context_example=in_context_example, seed=seed,
         )
         episodes = load_episodes(root, dataset, split, annotations)
         if limit is not None:

@@ -24,6 +24,14 @@ record with the wrong action whose target is the entity that action's view match
 (skipped for stop, for a view with no caption, and when that entity is the landmark
 itself): the model learns to name what the action leads to, so recovery succeeds
 only for candidates whose view shows the masked landmark.
+
+Which wrong options become TFV negatives (``LabelConfig.tfv_negative_pick``):
+``random`` draws them uniformly (seeded per step); ``adjacent`` takes the options whose
+letters stand next to the expert's (nearest first, the earlier letter on a tie). At
+inference TFV only judges candidates the navigator sampled, and with straight-first
+lettering those are nearly always neighbours: of run 7's verified decisions on the
+first 200 R2R val_seen episodes, 82% weighed ``A`` (stop) against ``B`` or ``B``
+against ``C``. Random negatives are mostly "go back" views no sample ever proposes.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from dvvln.train.matching import EntityMatcher, ViewRef, pick_entity
 
 NAVIGATION_TASKS = ("pred", "vm", "act", "cot")
 MEV_MASKS = ("random", "landmark")
+TFV_NEGATIVE_PICKS = ("random", "adjacent")
 
 
 @dataclass
@@ -58,6 +67,8 @@ class LabelConfig:
     mev_entities: int = 1
     #: random (any instruction entity, the expert's action) or landmark (see the module doc)
     mev_mask: str = "random"
+    #: random or adjacent (the wrong options lettered next to the expert's; see the module doc)
+    tfv_negative_pick: str = "random"
     in_context_example: bool = False
     seed: int = 0
 
@@ -69,6 +80,20 @@ class LabelConfig:
             raise ValueError("tfv_negatives and mev_entities must be >= 0")
         if self.mev_mask not in MEV_MASKS:
             raise ValueError(f"unknown mev_mask {self.mev_mask!r}: expected one of {', '.join(MEV_MASKS)}")
+        if self.tfv_negative_pick not in TFV_NEGATIVE_PICKS:
+            raise ValueError(f"unknown tfv_negative_pick {self.tfv_negative_pick!r}: "
+                             f"expected one of {', '.join(TFV_NEGATIVE_PICKS)}")
+
+
+def tfv_negatives(options: Sequence, gt_letter: str, config: LabelConfig, rng: random.Random) -> list:
+    """The wrong options a step's TFV False records are written for."""
+    wrong = [o for o in options if o.letter != gt_letter]
+    count = min(config.tfv_negatives, len(wrong))
+    if config.tfv_negative_pick == "random":
+        return rng.sample(wrong, count)
+    letters = [o.letter for o in options]
+    expert = letters.index(gt_letter)
+    return sorted(wrong, key=lambda o: (abs(letters.index(o.letter) - expert), letters.index(o.letter)))[:count]
 
 
 @dataclass
@@ -267,8 +292,7 @@ class LabelBuilder:
         queries = []
         for step in steps:
             rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}")
-            wrong = [o for o in step.observation.options if o.letter != step.gt_letter]
-            negatives = rng.sample(wrong, min(config.tfv_negatives, len(wrong)))
+            negatives = tfv_negatives(step.observation.options, step.gt_letter, config, rng)
             if config.mev_mask == "landmark":
                 masked = [step.landmark] if step.landmark_source == "instruction" and config.mev_entities > 0 \
                     and occurs_in(step.landmark, step.episode.instruction) else []
