@@ -204,8 +204,9 @@ def test_loss_is_on_target_tokens_only_and_matches_the_hf_loss(tiny_model, train
 
 def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
     settings = dict(steps=9, grad_accum=2, batch_tokens=700, save_every=2)
-    full = train(_config(tiny_model, train_file, tmp_path / "full", **settings), progress=False, log=lambda _: None)
-    interrupted = _config(tiny_model, train_file, tmp_path / "part", **settings)
+    full = train(_config(tiny_model, train_file, tmp_path / "full", command="dvvln train --out full", **settings),
+                 progress=False, log=lambda _: None)
+    interrupted = _config(tiny_model, train_file, tmp_path / "part", command="dvvln train --out part", **settings)
     first = train(interrupted, progress=False, log=lambda _: None, stop_after=5)
     assert first.steps == 5 and not (tmp_path / "part" / "adapter").exists()
     with pytest.raises(FileExistsError, match="--resume"):
@@ -214,10 +215,17 @@ def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
     with pytest.raises(ValueError, match="steps"):
         train(changed, progress=False, log=lambda _: None)
     messages = []
-    resumed = train(_config(tiny_model, train_file, tmp_path / "part", resume=True, **settings),
+    resumed = train(_config(tiny_model, train_file, tmp_path / "part", resume=True,
+                            command="dvvln train --out part --resume", **settings),
                     progress=False, log=messages.append)
     assert "resumed from step 4" in messages  # last checkpoint every 2 steps before the stop at 5
     assert resumed.steps == 9
+    # the adapter names the command that started the run, and every segment's
+    full_meta = json.loads((full.adapter / "adapter_config.json").read_text())
+    resumed_meta = json.loads((resumed.adapter / "adapter_config.json").read_text())
+    assert full_meta["commands"] == [full_meta["command"]] == ["dvvln train --out full"]
+    assert resumed_meta["commands"] == ["dvvln train --out part", "dvvln train --out part --resume"]
+    assert resumed_meta["command"] == "dvvln train --out part"
     a = load_file(str(full.adapter / "adapter.safetensors"))
     b = load_file(str(resumed.adapter / "adapter.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

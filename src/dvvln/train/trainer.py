@@ -354,6 +354,7 @@ def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int,
             "config": config.resume_key(),
             "data_hash": data_hash,
             "history": history,
+            "commands": list((adapter_meta or {}).get("commands", [config.command])),
         }
         torch.save(state, scratch / STATE_FILE)
     for old in checkpoint_dirs(Path(config.out))[: -max(1, config.keep_checkpoints)]:
@@ -361,10 +362,13 @@ def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int,
     return target
 
 
-def load_checkpoint(model, optimizer, scheduler, config: TrainConfig, data_hash: str) -> tuple[int, list[dict]]:
+def load_checkpoint(model, optimizer, scheduler, config: TrainConfig,
+                    data_hash: str) -> tuple[int, list[dict], list[str]]:
+    """Restore the latest checkpoint: its step, its loss history, and the commands of the
+    segments that wrote it (empty for checkpoints written before they were recorded)."""
     dirs = checkpoint_dirs(Path(config.out))
     if not dirs:
-        return 0, []
+        return 0, [], []
     latest = dirs[-1]
     state = torch.load(latest / STATE_FILE, map_location="cpu", weights_only=True)
     saved, now = state["config"], config.resume_key()
@@ -381,7 +385,7 @@ def load_checkpoint(model, optimizer, scheduler, config: TrainConfig, data_hash:
     scheduler.load_state_dict(state["scheduler"])
     torch.set_rng_state(state["torch_rng"])
     random.setstate(ast.literal_eval(state["python_rng"]))
-    return int(state["step"]), list(state["history"])
+    return int(state["step"]), list(state["history"]), list(state.get("commands", []))
 
 
 def _file_hash(path: Path) -> str:
@@ -527,14 +531,18 @@ def train(
     data_hash = hashlib.sha256(
         (_file_hash(Path(config.train)) + ":" + ",".join(tasks)).encode()
     ).hexdigest()
-    start_step, history = 0, []
+    start_step, history, earlier_commands = 0, [], []
     if checkpoint_dirs(out):
         if not config.resume:
             raise FileExistsError(
                 f"{out} already holds checkpoints of a run: pass --resume to continue it, or choose a new --out"
             )
-        start_step, history = load_checkpoint(model, optimizer, scheduler, config, data_hash)
+        start_step, history, earlier_commands = load_checkpoint(model, optimizer, scheduler, config, data_hash)
         log(f"resumed from step {start_step}")
+    # A run stopped for memory and resumed is several processes; the adapter names the
+    # command that started it (the one to reproduce it with) and every segment's.
+    adapter_meta["commands"] = [*earlier_commands, config.command]
+    adapter_meta["command"] = adapter_meta["commands"][0]
     _write_text_atomic(out / "train_config.json", json.dumps(asdict(config), indent=2) + "\n")
     log(
         f"{len(examples):,} examples ({', '.join(tasks)}), {micro_per_epoch:,} batches/epoch, "
