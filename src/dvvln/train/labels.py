@@ -31,7 +31,8 @@ letters stand next to the expert's (nearest first, the earlier letter on a tie).
 inference TFV only judges candidates the navigator sampled, and with straight-first
 lettering those are nearly always neighbours: of run 7's verified decisions on the
 first 200 R2R val_seen episodes, 82% weighed ``A`` (stop) against ``B`` or ``B``
-against ``C``. Random negatives are mostly "go back" views no sample ever proposes.
+against ``C``; a random negative is as likely to be a "go back" view, which samples
+rarely propose.
 """
 
 from __future__ import annotations
@@ -85,7 +86,7 @@ class LabelConfig:
                              f"expected one of {', '.join(TFV_NEGATIVE_PICKS)}")
 
 
-def tfv_negatives(options: Sequence, gt_letter: str, config: LabelConfig, rng: random.Random) -> list:
+def pick_tfv_negatives(options: Sequence, gt_letter: str, config: LabelConfig, rng: random.Random) -> list:
     """The wrong options a step's TFV False records are written for."""
     wrong = [o for o in options if o.letter != gt_letter]
     count = min(config.tfv_negatives, len(wrong))
@@ -292,7 +293,7 @@ class LabelBuilder:
         queries = []
         for step in steps:
             rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}")
-            negatives = tfv_negatives(step.observation.options, step.gt_letter, config, rng)
+            negatives = pick_tfv_negatives(step.observation.options, step.gt_letter, config, rng)
             if config.mev_mask == "landmark":
                 masked = [step.landmark] if step.landmark_source == "instruction" and config.mev_entities > 0 \
                     and occurs_in(step.landmark, step.episode.instruction) else []
