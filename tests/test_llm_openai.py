@@ -185,7 +185,7 @@ def test_a_served_adapter_lends_its_prompt_settings_to_the_client(server_factory
     plain = make_backend("openai", base_url=server.url)
     served = make_backend("openai", base_url=server.url, adapter="r2r")
     try:
-        assert getattr(plain, "adapter_config", None) is None
+        assert plain.adapter_config is None
         assert served.adapter_config["option_order"] == "straight-first"
         settings = EvalSettings(selector="greedy")
         assert prompt_example_for(plain, settings) is True  # a bare model needs the example

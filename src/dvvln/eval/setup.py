@@ -202,15 +202,7 @@ def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optiona
 
         if base_url is None:
             raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
-        backend = OpenAICompatBackend(base_url=base_url, model=model or "default", **options)
-        if adapter_path is not None:
-            # the server holds the weights (e.g. `dvvln model merge` of this adapter); its
-            # config still says how the model was trained to be prompted
-            from dvvln.llm.adapters import read_adapter_config
-
-            backend.adapter = str(adapter_path)
-            backend.adapter_config = read_adapter_config(adapter_path)
-        return backend
+        return OpenAICompatBackend(base_url=base_url, model=model or "default", adapter=adapter_path, **options)
     if kind == "vllm":
         from dvvln.llm.vllm_backend import VLLMBackend
 

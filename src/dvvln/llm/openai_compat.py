@@ -53,6 +53,7 @@ class OpenAICompatBackend(UsageAccounting):
         score_max_tokens: int = 0,
         transport: Optional[httpx.BaseTransport] = None,
         name: Optional[str] = None,
+        adapter: Optional[str | os.PathLike] = None,
     ) -> None:
         if concurrency < 1 or prompts_per_request < 1:
             raise ValueError("concurrency and prompts_per_request must be >= 1")
@@ -83,6 +84,14 @@ class OpenAICompatBackend(UsageAccounting):
         self.last_usage = TokenUsage()
         self.retries = 0
         self._lock = threading.Lock()
+        # The server holds the weights (e.g. `dvvln model merge` of this adapter); the
+        # adapter's config still says how that model was trained to be prompted.
+        self.adapter = str(adapter) if adapter is not None else None
+        self.adapter_config = None
+        if adapter is not None:
+            from dvvln.llm.adapters import read_adapter_config  # imports torch: only when asked
+
+            self.adapter_config = read_adapter_config(adapter)
 
     # ------------------------------------------------------------------ http
 
