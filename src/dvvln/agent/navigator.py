@@ -21,7 +21,21 @@ from dvvln.agent.verification import Candidate, DecisionContext
 from dvvln.env.observations import Observation
 from dvvln.llm.base import LLMBackend
 
-__all__ = ["Navigator", "NavigatorConfig", "Decision", "FALLBACK_RULE", "forward_fallback"]
+__all__ = ["Navigator", "NavigatorConfig", "Decision", "FALLBACK_RULE", "forward_fallback", "CANDIDATE_RULES"]
+
+CANDIDATE_RULES = ("per-action", "per-sample")
+"""What the verifiers score when the K samples disagree.
+
+per-action  samples with the same action merge into one candidate (its CoT: the first
+            sample's; ``votes``: how many chose it), and each action is verified once
+per-sample  every parsable sample is its own candidate, verified with its own CoT, and
+            the best-scoring sample's action is executed (the paper scores k = 1..K and
+            takes the argmax). ``votes`` is still the count of samples with that action.
+            It verifies up to K candidates instead of the distinct actions: its cost.
+
+Both execute at once, unverified, when every parsable sample chose the same action, and
+break ties to the higher S_TFV, then to the earliest candidate in decoding order.
+"""
 
 
 @dataclass
@@ -36,6 +50,13 @@ class NavigatorConfig:
     #: the option order the model was trained on (env.observations.OPTION_ORDERS);
     #: observations lettered another way are refused. None accepts any order.
     option_order: Optional[str] = None
+    #: what a verified selector scores (CANDIDATE_RULES): one candidate per distinct
+    #: action (per-action), or every parsable sample (per-sample, the paper's argmax over k)
+    candidates: str = "per-action"
+
+    def __post_init__(self) -> None:
+        if self.candidates not in CANDIDATE_RULES:
+            raise ValueError(f"unknown candidate rule {self.candidates!r}: choose from {', '.join(CANDIDATE_RULES)}")
 
 
 @dataclass
@@ -56,6 +77,7 @@ class Decision:
             "forward": forward_fallback(context.observation),
             "samples": self.samples, "candidates": [c.trace() for c in self.candidates], "choice": self.letter,
             "verified": self.verified, "skipped": self.skipped, "fallback": self.fallback,
+            **({"teacher": sorted(context.teacher)} if context.teacher is not None else {}),
         }
 
 
@@ -92,6 +114,31 @@ class Navigator:
         return build_navigation_prompt(context.instruction, context.option_texts, context.history,
                                        in_context_example=self.config.in_context_example)
 
+    def candidates(self, context: DecisionContext, samples: Sequence[str]) -> list[Candidate]:
+        """The parsable samples as candidates in decoding order, under the configured rule."""
+        letters = context.observation.letters
+        merged: dict[str, Candidate] = {}
+        each: list[Candidate] = []
+        for sample_index, text in enumerate(samples):
+            parsed = parse_cot(text, letters)
+            self.counts["samples"] += 1
+            if parsed.source == "view_match":
+                self.counts["samples_action_from_view_match"] += 1
+            if not parsed.valid:
+                self.counts["samples_unparsable"] += 1
+                continue
+            candidate = Candidate(parsed.action, text.strip(), parsed.prediction, first_sample=sample_index)
+            each.append(candidate)
+            if parsed.action in merged:
+                merged[parsed.action].votes += 1
+            else:
+                merged[parsed.action] = candidate
+        if self.config.candidates == "per-action":
+            return list(merged.values())
+        votes = Counter(c.letter for c in each)
+        return [Candidate(c.letter, c.cot, c.prediction, votes=votes[c.letter], first_sample=c.first_sample)
+                for c in each]
+
     def decide(self, contexts: Sequence[DecisionContext]) -> list[Decision]:
         if not contexts:
             return []
@@ -124,29 +171,15 @@ class Navigator:
         to_verify: list[tuple[int, DecisionContext, list[Candidate]]] = []
         for index, (context, samples) in enumerate(zip(contexts, outputs)):
             self.counts["decisions"] += 1
-            letters = context.observation.letters
-            candidates: dict[str, Candidate] = {}
-            for sample_index, text in enumerate(samples):
-                parsed = parse_cot(text, letters)
-                self.counts["samples"] += 1
-                if parsed.source == "view_match":
-                    self.counts["samples_action_from_view_match"] += 1
-                if not parsed.valid:
-                    self.counts["samples_unparsable"] += 1
-                    continue
-                if parsed.action in candidates:
-                    candidates[parsed.action].votes += 1
-                else:
-                    candidates[parsed.action] = Candidate(parsed.action, text.strip(), parsed.prediction,
-                                                          first_sample=sample_index)
-            ordered = list(candidates.values())
+            ordered = self.candidates(context, samples)
+            actions = {c.letter for c in ordered}
             if not ordered:
                 self.counts["fallback_decisions"] += 1
                 decisions.append(Decision(forward_fallback(context.observation), [], list(samples), fallback=True))
-            elif len(ordered) == 1:
+            elif len(actions) == 1:
                 if selector.samples > 1:
                     self.counts["skipped_verification"] += 1
-                decisions.append(Decision(ordered[0].letter, ordered, list(samples), skipped=selector.samples > 1))
+                decisions.append(Decision(ordered[0].letter, ordered[:1], list(samples), skipped=selector.samples > 1))
             else:
                 decisions.append(None)
                 to_verify.append((index, context, ordered))

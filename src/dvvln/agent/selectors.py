@@ -15,10 +15,10 @@ candidate in decoding order.
 
 from __future__ import annotations
 
-import hashlib
 from typing import Protocol, Sequence
 
-from dvvln.agent.verification import Candidate, DecisionContext, MaskedEntityVerifier, TrueFalseVerifier
+from dvvln.agent.verification import (Candidate, DecisionContext, MaskedEntityVerifier, TrueFalseVerifier,
+                                     derive_seed)
 from dvvln.llm.base import LLMBackend
 
 SELECTOR_NAMES = ("greedy", "vote", "tfv", "mev", "dual", "dual-ev", "dual-adaptive")
@@ -30,11 +30,6 @@ paper's dual picked the expert's action as often or more at 0.2, and verified ab
 half as many decisions as at 0.7, since more steps' K samples agree (README,
 "Candidate temperature"). With verifiers that carry more signal a higher temperature
 may pay; ``dvvln sweep --temperatures`` measures it."""
-
-
-def derive_seed(seed: int, *parts: object) -> int:
-    digest = hashlib.sha256(":".join(str(p) for p in (seed, *parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
 
 
 def best_index(candidates: Sequence[Candidate]) -> int:
@@ -140,24 +135,45 @@ class AdaptiveDualSelector:
         return [best_index(candidates) for _, candidates in items]
 
 
+CONTROLLABLE = ("tfv", "mev", "dual")
+"""The selectors whose verifiers can be controlled (agent.oracle); greedy and vote verify nothing."""
+
+
 def make_selector(name: str, K: int = 4, P: int = 4, R: int = 1, temperature: float = CANDIDATE_TEMPERATURE,
-                  verify_temperature: float = 1.0, salience: str = "window") -> Selector:
+                  verify_temperature: float = 1.0, salience: str = "window", tfv: str = "model",
+                  mev: str = "model") -> Selector:
+    """A selector by name. ``tfv`` and ``mev`` choose each check's verifier: ``model`` (the
+    LLM, the default) or ``oracle:Q`` (a controlled verifier right with probability Q)."""
+    from dvvln.agent.oracle import ControlledMaskedEntityVerifier, ControlledTrueFalseVerifier, parse_verifier_spec
+
+    tfv_quality = parse_verifier_spec(tfv, "--tfv")
+    mev_quality = parse_verifier_spec(mev, "--mev")
+    if name not in SELECTOR_NAMES:
+        raise ValueError(f"unknown selector {name!r}: choose from {', '.join(SELECTOR_NAMES)}")
     if name == "greedy":
         return GreedySelector()
     if name == "vote":
         return VoteSelector(samples=K, temperature=temperature)
-    tfv = lambda expected=False: TrueFalseVerifier(samples=P, temperature=verify_temperature, expected=expected)  # noqa: E731
-    mev = lambda expected=False: MaskedEntityVerifier(entities=R, samples=P, temperature=verify_temperature,  # noqa: E731
-                                                      expected=expected, salience=salience)
-    if name == "tfv":
-        return VerifiedSelector("tfv", [tfv()], samples=K, temperature=temperature)
-    if name == "mev":
-        return VerifiedSelector("mev", [mev()], samples=K, temperature=temperature)
-    if name == "dual":
-        return VerifiedSelector("dual", [tfv(), mev()], samples=K, temperature=temperature)
+    uses = {"tfv": name in ("tfv", "dual"), "mev": name in ("mev", "dual")}
+    for check, quality in (("tfv", tfv_quality), ("mev", mev_quality)):
+        if quality is not None and name not in CONTROLLABLE:
+            raise ValueError(f"--{check} oracle: controlled verifiers apply to {', '.join(CONTROLLABLE)}, not {name}")
+
+    def make_tfv(expected: bool = False):
+        if tfv_quality is not None:
+            return ControlledTrueFalseVerifier(tfv_quality, samples=P)
+        return TrueFalseVerifier(samples=P, temperature=verify_temperature, expected=expected)
+
+    def make_mev(expected: bool = False):
+        if mev_quality is not None:
+            return ControlledMaskedEntityVerifier(mev_quality, entities=R, samples=P, salience=salience)
+        return MaskedEntityVerifier(entities=R, samples=P, temperature=verify_temperature, expected=expected,
+                                    salience=salience)
+
+    if name in CONTROLLABLE:
+        verifiers = ([make_tfv()] if uses["tfv"] else []) + ([make_mev()] if uses["mev"] else [])
+        return VerifiedSelector(name, verifiers, samples=K, temperature=temperature)
     if name == "dual-ev":
-        return VerifiedSelector("dual-ev", [tfv(True), mev(True)], samples=K, temperature=temperature)
-    if name == "dual-adaptive":
-        return AdaptiveDualSelector(samples=K, judgements=P, entities=R, temperature=temperature,
-                                    verify_temperature=verify_temperature, salience=salience)
-    raise ValueError(f"unknown selector {name!r}: choose from {', '.join(SELECTOR_NAMES)}")
+        return VerifiedSelector("dual-ev", [make_tfv(True), make_mev(True)], samples=K, temperature=temperature)
+    return AdaptiveDualSelector(samples=K, judgements=P, entities=R, temperature=temperature,
+                                verify_temperature=verify_temperature, salience=salience)

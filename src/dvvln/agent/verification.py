@@ -8,6 +8,7 @@ mode replaces the P samples by P times the model's probability from one scored p
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Protocol, Sequence
@@ -26,6 +27,12 @@ from dvvln.llm.base import LLMBackend
 from dvvln.llm.choices import score_choices
 
 
+def derive_seed(seed: int, *parts: object) -> int:
+    """A 63-bit seed for one named draw of a run (its seed and the draw's parts)."""
+    digest = hashlib.sha256(":".join(str(p) for p in (seed, *parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
 @dataclass
 class DecisionContext:
     """Everything a decision at one step of one episode depends on."""
@@ -40,6 +47,9 @@ class DecisionContext:
     navigation_prompt: str = ""
     #: the candidates' predicted landmarks in decoding order (MEV's "predicted" salience)
     predictions: list[str] = field(default_factory=list)
+    #: the teacher's option letters here (env.teacher; set by the evaluation runner):
+    #: read only by controlled verifiers and by the traces, never by a model verifier
+    teacher: Optional[frozenset] = None
     #: masked instructions by salience rule and entity count, computed once per decision
     #: (see MaskedEntityVerifier.masked)
     masked_cache: dict = field(default_factory=dict, repr=False, compare=False)

@@ -19,6 +19,7 @@ app = typer.Typer(
 COMMAND_MODULES = [
     "dvvln.cli.nav",
     "dvvln.cli.evaluate",
+    "dvvln.cli.study",
     "dvvln.cli.world",
     "dvvln.cli.model",
     "dvvln.cli.train",

@@ -52,6 +52,12 @@ OptionOrderOpt = typer.Option(None, "--option-order",
                               help="How moves are lettered: left-to-right or straight-first (default: the order the "
                                    "adapter was trained on, recorded in its config; left-to-right without one).")
 MaxNewOpt = typer.Option(40, "--max-new-tokens", help="Longest chain of thought sampled per candidate.")
+TfvOpt = typer.Option("model", "--tfv", help="TFV's verifier: model (the LLM) or oracle:Q, a controlled verifier right with "
+                      "probability Q against the teacher action (runs are labelled as such).")
+MevOpt = typer.Option("model", "--mev", help="MEV's verifier: model or oracle:Q (as --tfv).")
+CandidatesOpt = typer.Option("per-action", "--candidates",
+                             help="What verification scores: per-action (each distinct action once) or per-sample "
+                                  "(every sample, the paper's argmax over k).")
 
 
 def _settings(*, adapter: str, model: Optional[str], backend: str, annotations: Optional[Path] = None,
@@ -119,7 +125,8 @@ def _print_rows(rows, title):
         sr = f"{r['SR']:.1f}" + (f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "")
         cost = r.get("cost_per_decision") or {}
         rel = (r.get("relative_cost") or {}).get("wall_seconds")
-        table.add_row(r["mode"], str(r["episodes"]), sr, f"{r['SPL']:.1f}", f"{r['NE']:.2f}", f"{r['OSR']:.1f}",
+        mode = r["mode"] if r.get("verifiers", "model") == "model" else f"{r['mode']} [{r['verifiers']}]"
+        table.add_row(mode, str(r["episodes"]), sr, f"{r['SPL']:.1f}", f"{r['NE']:.2f}", f"{r['OSR']:.1f}",
                       f"{r['nDTW']:.1f}", f"{cost.get('wall_seconds', 0):.3f}",
                       f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-"))
     Console().print(table)
@@ -134,7 +141,8 @@ def eval_command(
     batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
     example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
     avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
-    option_order: Optional[str] = OptionOrderOpt,
+    option_order: Optional[str] = OptionOrderOpt, tfv: str = TfvOpt, mev: str = MevOpt,
+    candidates: str = CandidatesOpt,
     ray: Optional[str] = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'local' for a local cluster or a cluster address."),
     workers: int = typer.Option(2, "--workers", help="Ray workers (with --ray)."),
 ) -> None:
@@ -145,7 +153,8 @@ def eval_command(
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, max_new_tokens=max_new_tokens,
                          avoid_revisits=avoid_revisits, mev_salience=mev_salience, greedy_candidate=greedy_candidate,
-                         option_order=option_order, adapter=adapter, model=model, backend=backend)
+                         option_order=option_order, tfv=tfv, mev=mev, candidates=candidates,
+                         adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     if ray is not None:
         from dvvln.eval.distributed import run_sharded
@@ -158,7 +167,8 @@ def eval_command(
 
         llm = _backend(backend, model, adapter, base_url, threads, options)
         metrics = run_one(llm, eval_data, settings, out)
-    typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI", "numerics") if k in metrics}))
+    typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI", "numerics", "verifiers")
+                           if k in metrics}))
     typer.echo(f"wrote {out / 'submission.json'} and {out / 'metrics.json'}")
 
 
@@ -171,7 +181,8 @@ def ablate_command(
     entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt, example: Optional[bool] = ExampleOpt,
     modes: str = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run."),
     autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
-    option_order: Optional[str] = OptionOrderOpt,
+    option_order: Optional[str] = OptionOrderOpt, tfv: str = TfvOpt, mev: str = MevOpt,
+    candidates: str = CandidatesOpt,
 ) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
@@ -182,7 +193,7 @@ def ablate_command(
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, avoid_revisits=avoid_revisits,
                          mev_salience=mev_salience, greedy_candidate=greedy_candidate, option_order=option_order,
-                         adapter=adapter, model=model, backend=backend)
+                         tfv=tfv, mev=mev, candidates=candidates, adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
     rows = ablate(llm, eval_data, settings, out, modes=[m.strip() for m in modes.split(",") if m.strip()],
@@ -207,7 +218,8 @@ def sweep_command(
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at K=4, P=4), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
     autocast: str = AutocastOpt, avoid_revisits: bool = RevisitOpt, mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
-    option_order: Optional[str] = OptionOrderOpt,
+    option_order: Optional[str] = OptionOrderOpt, tfv: str = TfvOpt, mev: str = MevOpt,
+    candidates: str = CandidatesOpt,
 ) -> None:
     """Sensitivity: K in 1,2,4,6,8 (P=4) and P in 1,2,4,6 (K=4), with the paper's plots; optionally the temperature."""
     from dvvln.eval.experiments import sweep
@@ -220,7 +232,7 @@ def sweep_command(
                          verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
                          entities=entities, example=example, avoid_revisits=avoid_revisits,
                          mev_salience=mev_salience, greedy_candidate=greedy_candidate, option_order=option_order,
-                         adapter=adapter, model=model, backend=backend)
+                         tfv=tfv, mev=mev, candidates=candidates, adapter=adapter, model=model, backend=backend)
     eval_data = _load(data, settings)
     llm = _backend(backend, model, adapter, base_url, threads, options)
     result = sweep(llm, eval_data, settings, out, ks=axes["K"], ps=axes["P"], temperatures=axes["temperature"],

@@ -206,7 +206,7 @@ class ShardWorker:
         runner = _ShardRunner(shard_episodes, self.data.graphs, self.data.observer, self.navigator, self.out,
                               bbox=self.data.bbox, batch_episodes=self.settings.batch_episodes,
                               config=self.settings.as_dict(), on_episode=on_record, results_file=path,
-                              avoid_revisits=self.settings.avoid_revisits)
+                              avoid_revisits=self.settings.avoid_revisits, verifiers=self.settings.verifiers)
         finished = runner.run_episodes(shard_episodes, skip=existing) if todo else 0
         return {
             "shard": self.shard,
@@ -384,7 +384,7 @@ def run_sharded(
     config = settings.as_dict()
     config["distributed"] = {"address": info["address"], "workers": workers}
     runner = EvalRunner(eval_data.episodes, eval_data.graphs, observer_totals, totals, out,
-                        bbox=eval_data.bbox, config=config)
+                        bbox=eval_data.bbox, config=config, verifiers=settings.verifiers)
     runner.seconds = sum(s["run_seconds"] for s in info["shards"])
     metrics = runner.finalize()
     metrics["distributed"] = info

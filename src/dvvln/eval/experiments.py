@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 from dvvln.env.submission import atomic_write_json, atomic_write_text
+from dvvln.agent.selectors import make_selector
 from dvvln.eval.runner import EvalRunner
 from dvvln.eval.setup import EvalData, EvalSettings, make_navigator
 from dvvln.llm.base import LLMBackend, TokenUsage
@@ -30,7 +31,7 @@ def run_one(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir
         navigator = make_navigator(backend, settings, extractor)
         runner = EvalRunner(data.episodes, data.graphs, data.observer, navigator, out_dir, bbox=data.bbox,
                             batch_episodes=settings.batch_episodes, config=settings.as_dict(),
-                            avoid_revisits=settings.avoid_revisits)
+                            avoid_revisits=settings.avoid_revisits, verifiers=settings.verifiers)
         return runner.run().metrics
     finally:
         saved.add(backend.usage)
@@ -38,7 +39,7 @@ def run_one(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir
 
 
 def _row(name: str, metrics: dict, greedy: Optional[dict]) -> dict:
-    row = {"mode": name, "episodes": metrics["episodes"]}
+    row = {"mode": name, "episodes": metrics["episodes"], "verifiers": metrics.get("verifiers", "model")}
     for key in TABLE_KEYS:
         row[key] = metrics[key]
         row[f"{key}_CI"] = metrics.get("CI", {}).get(key)
@@ -58,6 +59,8 @@ def ablate(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir:
            modes: Sequence[str] = PAPER_ABLATION + EXTRA_MODES, extractor=None,
            progress: Optional[Callable[[str, dict], None]] = None) -> list[dict]:
     out_dir = Path(out_dir)
+    for mode in modes:  # every mode's name and verifier pairing, before anything runs
+        make_selector(mode, tfv=settings.tfv, mev=settings.mev)
     rows, results = [], {}
     for mode in modes:
         run_settings = copy.deepcopy(settings)
@@ -75,39 +78,53 @@ def ablate(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir:
     return rows
 
 
-def paired_differences(out_dir: Path, modes: Sequence[str], data: EvalData, baselines: Sequence[str] = ("greedy", "vote"),
-                       samples: int = 1000, seed: int = 0) -> dict[str, dict]:
-    """Per mode, its SR minus each baseline's on the same episodes, in points, with a
-    95% paired bootstrap interval (episodes resampled together): the honest margin,
-    since two runs on one split share most of their variance."""
-    import numpy as np
-
+def episode_success(folder: Path, data: EvalData) -> dict[str, float]:
+    """Per-episode SR (0 or 1) of the run in ``folder``, over this data's episodes only
+    (a results file may hold more episodes than this run's: a larger --limit before)."""
     from dvvln.env.submission import score_predictions
     from dvvln.eval.runner import RESULTS, read_results
 
-    success = {}
     wanted = {e.episode_id for e in data.episodes}
-    for mode in modes:
-        records = read_results(Path(out_dir) / mode / RESULTS)
-        # a results file may hold more episodes than this run's (a larger --limit before)
-        trajectories = {k: r["trajectory"] for k, r in records.items() if k in wanted}
-        scores, _ = score_predictions(trajectories, data.episodes, data.graphs,
-                                      data.bbox, partial=True, bootstrap=0)
-        success[mode] = {s.episode_id: s.SR for s in scores}
+    records = read_results(Path(folder) / RESULTS)
+    trajectories = {k: r["trajectory"] for k, r in records.items() if k in wanted}
+    scores, _ = score_predictions(trajectories, data.episodes, data.graphs, data.bbox, partial=True, bootstrap=0)
+    return {s.episode_id: s.SR for s in scores}
+
+
+def paired_interval(success: dict[str, float], base: dict[str, float], samples: int = 1000,
+                    seed: int = 0, rng=None) -> Optional[list[float]]:
+    """SR(success) - SR(base) in points over their common episodes, with a 95% paired
+    bootstrap interval (episodes resampled together): [mean, low, high]; None without
+    common episodes."""
+    import numpy as np
+
+    common = sorted(set(success) & set(base))
+    if not common:
+        return None
+    diff = np.array([success[e] - base[e] for e in common], dtype=np.float64) * 100.0
+    rng = np.random.default_rng(seed) if rng is None else rng
+    means = diff[rng.integers(0, len(diff), size=(samples, len(diff)))].mean(axis=1)
+    low, high = np.quantile(means, [0.025, 0.975])
+    return [round(float(diff.mean()), 2), round(float(low), 2), round(float(high), 2)]
+
+
+def paired_differences(out_dir: Path, modes: Sequence[str], data: EvalData, baselines: Sequence[str] = ("greedy", "vote"),
+                       samples: int = 1000, seed: int = 0) -> dict[str, dict]:
+    """Per mode, its SR minus each baseline's on the same episodes, in points, with a
+    95% paired bootstrap interval: the honest margin, since two runs on one split share
+    most of their variance."""
+    import numpy as np
+
+    success = {mode: episode_success(Path(out_dir) / mode, data) for mode in modes}
     out: dict[str, dict] = {}
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # one stream over all pairs, in order
     for mode in modes:
         for base in baselines:
             if base == mode or base not in success or (mode in baselines and baselines.index(mode) < baselines.index(base)):
                 continue  # itself, absent, or the mirror of a margin already listed (greedy - vote = -(vote - greedy))
-            common = sorted(set(success[mode]) & set(success[base]))
-            if not common:
-                continue
-            diff = np.array([success[mode][e] - success[base][e] for e in common], dtype=np.float64) * 100.0
-            means = diff[rng.integers(0, len(diff), size=(samples, len(diff)))].mean(axis=1)
-            low, high = np.quantile(means, [0.025, 0.975])
-            out.setdefault(mode, {})[f"SR_minus_{base}"] = [round(float(diff.mean()), 2), round(float(low), 2),
-                                                             round(float(high), 2)]
+            interval = paired_interval(success[mode], success[base], samples, rng=rng)
+            if interval is not None:
+                out.setdefault(mode, {})[f"SR_minus_{base}"] = interval
     return out
 
 
@@ -133,8 +150,9 @@ def ablation_markdown(rows: Sequence[dict], settings: Optional[dict] = None) -> 
         cost = r.get("cost_per_decision") or {}
         rel = (r.get("relative_cost") or {}).get("wall_seconds")
         tokens = (cost.get("prompt_tokens", 0) + cost.get("generated_tokens", 0) + cost.get("scored_tokens", 0)) if cost else 0
+        label = r["mode"] if r.get("verifiers", "model") == "model" else f"{r['mode']} [{r['verifiers']}]"
         lines.append(
-            f"| {r['mode']} | {r['episodes']} | " + " | ".join(_fmt_ci(r[k], r.get(f'{k}_CI')) for k in TABLE_KEYS)
+            f"| {label} | {r['episodes']} | " + " | ".join(_fmt_ci(r[k], r.get(f'{k}_CI')) for k in TABLE_KEYS)
             + f" | {cost.get('backend_calls', 0):.2f} | {tokens:.0f} | {cost.get('wall_seconds', 0):.3f} | "
             + (f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-")) + " |"
         )

@@ -32,6 +32,8 @@ from dvvln.env.nav_env import NavEnv
 from dvvln.env.objects import BBoxIndex
 from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
+from dvvln.env.teacher import Teacher
+from dvvln.eval.ceiling import teacher_summary
 
 RESULTS = "results.jsonl"
 COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens",
@@ -183,6 +185,7 @@ class EvalRunner:
         config: Optional[dict] = None,
         on_episode: Optional[Callable[[dict], None]] = None,
         avoid_revisits: bool = False,
+        verifiers: str = "model",
     ):
         self.episodes = list(episodes)
         self.graphs = graphs
@@ -194,6 +197,9 @@ class EvalRunner:
         self.config = dict(config or {})
         self.on_episode = on_episode
         self.avoid_revisits = avoid_revisits
+        #: what verified the decisions (EvalSettings.verifiers): a results file holds one kind only
+        self.verifiers = verifiers
+        self.teacher = Teacher(bbox)
         self.counts: Counter = Counter()
         self.seconds = 0.0
 
@@ -254,6 +260,8 @@ class EvalRunner:
                                        env.states[i].episode.instruction, env.observe(i), env.states[i].history)
                 for i in active
             ]
+            for i, context in zip(active, contexts):
+                context.teacher = self.teacher.letters(env.graph(i), env.states[i].episode, context.observation)
             before = _cost_counters(usage)
             decisions = self.navigator.decide(contexts)
             after = _cost_counters(usage)
@@ -281,6 +289,8 @@ class EvalRunner:
         numerics = getattr(self.navigator.backend, "numerics", None)
         if numerics:
             record["numerics"] = numerics
+        if self.verifiers != "model":
+            record["verifiers"] = self.verifiers
         sink.write(json.dumps(record) + "\n")
         sink.flush()
         os.fsync(sink.fileno())
@@ -318,6 +328,8 @@ class EvalRunner:
             "config": self.config,
             "numerics": dict(Counter(done[e.episode_id].get("numerics", "unrecorded") for e in self.episodes)),
             "on_reference_path": decisions_on_reference_path(self.episodes, done),
+            "verifiers": self.verifiers,
+            "teacher": teacher_summary(done[e.episode_id] for e in self.episodes),
         })
         # cost per decision from the per-episode records, so a resumed run still reports it
         costed = [done[e.episode_id] for e in self.episodes if "cost" in done[e.episode_id]]
@@ -329,8 +341,18 @@ class EvalRunner:
         atomic_write_json(self.out_dir / METRICS, metrics)
         return metrics
 
+    def check_verifiers(self, done: dict[str, dict]) -> None:
+        """Refuse to add episodes to a results file whose episodes another kind of verifier
+        decided: a controlled-verifier run is never mixed into a model run, or the reverse."""
+        other = Counter(r.get("verifiers", "model") for r in done.values() if r.get("verifiers", "model") != self.verifiers)
+        if other:
+            found = ", ".join(f"{count} by {label}" for label, count in sorted(other.items()))
+            raise ValueError(f"{self.results_path}: its finished episodes were verified {found}, but this run's "
+                             f"verifiers are {self.verifiers}: use another --out")
+
     def run(self) -> RunSummary:
         done = read_results(self.results_path)
+        self.check_verifiers(done)
         pending = self.pending(done)
         resumed = len(self.episodes) - len(pending)
         current = getattr(self.navigator.backend, "numerics", None)

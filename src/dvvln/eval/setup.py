@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Optional
 
 from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
-from dvvln.agent.navigator import Navigator, NavigatorConfig
+from dvvln.agent.navigator import CANDIDATE_RULES, Navigator, NavigatorConfig
+from dvvln.agent.oracle import verifier_label
 from dvvln.agent.prompts import TFV_PROMPT_STYLE
-from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, make_selector
+from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
 from dvvln.agent.verification import SALIENCE_RULES, TrueFalseVerifier
 from dvvln.env import data_root as layout
 from dvvln.env.datasets import Episode, load_episodes
@@ -92,9 +93,19 @@ class EvalSettings:
     #: how moves are lettered (env.observations.OPTION_ORDERS); None follows the
     #: adapter's recorded order (left-to-right for adapters that record none)
     option_order: Optional[str] = None
+    #: each check's verifier: model (the LLM) or oracle:Q (agent.oracle, right with probability Q)
+    tfv: str = "model"
+    mev: str = "model"
+    #: what verified selectors score: per-action or per-sample (agent.navigator.CANDIDATE_RULES)
+    candidates: str = "per-action"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.tfv = verifier_label(self.tfv, "--tfv")
+        self.mev = verifier_label(self.mev, "--mev")
+        make_selector(self.selector, K=self.K, P=self.P, R=self.R, tfv=self.tfv, mev=self.mev)  # names and pairings
+        if self.candidates not in CANDIDATE_RULES:
+            raise ValueError(f"unknown candidate rule {self.candidates!r}: choose from {', '.join(CANDIDATE_RULES)}")
         if self.mev_salience not in SALIENCE_RULES:
             raise ValueError(f"unknown MEV salience {self.mev_salience!r}: choose from {', '.join(SALIENCE_RULES)}")
         if self.option_order is not None:
@@ -102,6 +113,17 @@ class EvalSettings:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def verifiers(self) -> str:
+        """What verified this run's decisions, as results and reports label it: ``model``,
+        or the controlled checks of the selector (e.g. ``tfv=oracle:0.8,mev=oracle:0.8``)."""
+        checks = {"tfv": self.selector in ("tfv", "dual"), "mev": self.selector in ("mev", "dual")}
+        if self.selector not in CONTROLLABLE:
+            return "model"
+        parts = [f"{check}={getattr(self, check)}" for check, used in checks.items()
+                 if used and getattr(self, check) != "model"]
+        return ",".join(parts) or "model"
 
 
 @dataclass
@@ -172,7 +194,7 @@ def option_order_for(backend: LLMBackend, settings: EvalSettings) -> Optional[st
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
                              temperature=settings.temperature, verify_temperature=settings.verify_temperature,
-                             salience=settings.mev_salience)
+                             salience=settings.mev_salience, tfv=settings.tfv, mev=settings.mev)
     style = (getattr(backend, "adapter_config", None) or {}).get("tfv_prompt")
     runs_tfv = any(isinstance(v, TrueFalseVerifier) for v in selector.verifiers)
     if runs_tfv and style is not None and style != TFV_PROMPT_STYLE:
@@ -182,7 +204,7 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
                              in_context_example=prompt_example_for(backend, settings), seed=settings.seed,
                              greedy_candidate=settings.greedy_candidate,
-                             option_order=option_order_for(backend, settings))
+                             option_order=option_order_for(backend, settings), candidates=settings.candidates)
     return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
 
 
