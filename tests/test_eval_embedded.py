@@ -82,3 +82,27 @@ def test_demo_command_runs_the_ablation_and_writes_the_report(tmp_path):
     assert again.exit_code == 0, again.output
     assert "building a synthetic world" not in again.output
     assert (out / "ablation" / "dual" / "results.jsonl").read_text() == before
+
+
+def test_verifier_study_with_the_embedded_model_reaches_its_ceiling(tiny_world, tmp_path):
+    """dvvln study verifiers end to end: the real navigator samples the candidates, the
+    controlled dual at q = 1 executes a teacher action wherever one was a candidate,
+    and a rerun resumes every row without sampling again."""
+    out = tmp_path / "study"
+    args = ["study", "verifiers", "--data", str(tiny_world), "--split", "val_unseen", "--adapter", "world",
+            "--qualities", "0.5,1.0", "--selectors", "dual", "--model-selectors", "", "--limit", "3",
+            "--temperature", "0.7", "--out", str(out), "--threads", "2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    study = json.loads((out / "study.json").read_text())
+    assert [r["name"] for r in study["rows"]] == ["greedy", "vote", "dual-oracle1", "dual-oracle0.5"]
+    steps = [s for line in (out / "dual-oracle1" / "results.jsonl").read_text().splitlines()
+             for s in json.loads(line)["steps"]]
+    verified = [s for s in steps if s["verified"]]
+    assert verified, "no step had disagreeing candidates at temperature 0.7"
+    for step in verified:
+        if any(c["letter"] in step["teacher"] for c in step["candidates"]):
+            assert step["choice"] in step["teacher"]
+    assert (out / "study.png").is_file() and "Ceiling" in (out / "study.md").read_text()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0 and "0 misses" in again.output

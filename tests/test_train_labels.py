@@ -342,3 +342,36 @@ def test_clip_matcher_uses_the_image_scorer_and_falls_back_without_images():
     assert seen == ["img1", "vp2"]
     with pytest.raises(FileNotFoundError, match="no image"):
         ClipMatcher(scorer).scores([(["sofa"], without)])
+
+
+def test_off_path_labels_follow_the_teacher_after_a_seeded_wrong_move(caption_world, spacy_extractor):
+    from dvvln.env.teacher import Teacher
+
+    episodes = load_episodes(caption_world, "r2r", "train")
+    plain = list(_builder(caption_world, spacy_extractor).records(episodes))
+    builder = _builder(caption_world, spacy_extractor, config=LabelConfig(off_path=4, off_path_follow=2, seed=1))
+    records = list(builder.records(episodes))
+    on_path = [r for r in records if not r.get("off_path")]
+    assert on_path == plain  # the expert states are untouched
+    off = [r for r in records if r.get("off_path") and r["task"] == "cot"]
+    assert off and builder.stats.off_path_steps == len(off)
+    graphs = GraphStore(connectivity_dir(caption_world))
+    observer = ObservationBuilder(NavGPTCaptions(caption_world, summarized=True))
+    by_id = {e.episode_id: e for e in episodes}
+    reference = {e.episode_id: set(e.reference_path) for e in episodes}
+    left_the_path = 0
+    for record in off:
+        episode = by_id[record["episode_id"]]
+        left_the_path += record["viewpoint"] not in reference[episode.episode_id]
+        # the label is a teacher action at the recorded state (rebuilt from the prompt's options)
+        graph = graphs.get(episode.scan)
+        candidates = [observer.observe(graph, record["viewpoint"], h / 8 * 2 * math.pi) for h in range(8)]
+        observation = next(o for o in candidates if all(o.text in record["prompt"] for o in o.options))
+        assert record["gt_letter"] in Teacher().letters(graph, episode, observation)
+        assert record["target"].startswith(" Prediction: ") and record["deviation"] in range(4)
+    assert left_the_path > 0
+    again = list(_builder(caption_world, spacy_extractor, config=LabelConfig(off_path=4, off_path_follow=2, seed=1))
+                 .records(episodes))
+    assert again == records
+    with pytest.raises(ValueError, match="off_path"):
+        LabelConfig(off_path=-1)

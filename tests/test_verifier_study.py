@@ -325,6 +325,11 @@ def test_study_writes_its_rows_table_and_figure_and_resumes_from_the_memo(line_w
     assert (tmp_path / "s" / "study.png").stat().st_size > 10_000
     assert "ceiling" in (tmp_path / "s" / "study.md").read_text()
     assert json.loads((tmp_path / "s" / "study.json").read_text())["rows"] == result["rows"]
+    from dvvln.eval.report import build_report
+
+    page = build_report(tmp_path / "s").read_text()
+    assert "dual-oracle1 [tfv=oracle:1,mev=oracle:1]" in page and "T0.8/vote" in page
+    assert by["per-sample/dual-model"]["teacher"]["candidates_per_verified"] > by["dual-model"]["teacher"]["candidates_per_verified"]
     calls = backend.usage.calls
     again = study_verifiers(backend, data, EvalSettings(), tmp_path / "s", qualities=[0.5, 1.0],
                             temperatures=[0.2, 0.8], per_sample=True)

@@ -44,7 +44,10 @@ def labels(
     mev_mask: str = typer.Option("random", "--mev-mask", help="MEV records mask: random (any instruction entity, expert action) or landmark (the step's landmark, plus wrong actions naming what they lead to)."),
     in_context_example: bool = typer.Option(False, "--example/--no-example", help="Put the in-context example into cot prompts (longer, slower training)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the verifier negative and mask draws."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the verifier negative and mask draws (and of --off-path)."),
+    off_path: int = typer.Option(0, "--off-path", help="Seeded deviations from the reference path per episode: a wrong "
+                                 "move, then teacher-labelled states (stop within 3 m, else a shortest-path move)."),
+    off_path_follow: int = typer.Option(2, "--off-path-follow", help="Teacher-labelled states after each wrong move."),
 ) -> None:
     """Build step-wise CoT labels (Prediction / View match / Action) along the reference
     paths and write training records {task, episode_id, step, prompt, target, ...}."""
@@ -62,7 +65,7 @@ def labels(
         config = LabelConfig(
             tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
             mev_entities=mev_entities, mev_mask=mev_mask, tfv_negative_pick=tfv_negative_pick,
-            in_context_example=in_context_example, seed=seed,
+            in_context_example=in_context_example, seed=seed, off_path=off_path, off_path_follow=off_path_follow,
         )
         episodes = load_episodes(root, dataset, split, annotations)
         if limit is not None:

@@ -52,6 +52,7 @@ def teacher_summary(records: Iterable[dict]) -> dict:
             if not (step.get("verified") and candidates):
                 continue
             counts["verified"] += 1
+            counts["verified_candidates"] += len(candidates)
             counts["recall"] += any(c["letter"] in teacher for c in candidates)
             counts["verified_chose_teacher"] += step["choice"] in teacher
             top = candidates[most_voted([c["votes"] for c in candidates])]["letter"]
@@ -86,6 +87,8 @@ def teacher_summary(records: Iterable[dict]) -> dict:
         "chose_teacher": rate("chose_teacher", "decisions"),
         "verified": counts["verified"],
         "candidate_recall": rate("recall", "verified"),
+        # candidates verified per verified decision: what per-sample costs over per-action
+        "candidates_per_verified": round(counts["verified_candidates"] / counts["verified"], 3) if counts["verified"] else None,
         "verified_chose_teacher": rate("verified_chose_teacher", "verified"),
         "verified_top_voted_teacher": rate("top_voted_teacher", "verified"),
         "tfv_judgements": counts["tfv_judgements"],

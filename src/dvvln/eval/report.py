@@ -25,6 +25,10 @@ def discover_runs(folder: Path) -> dict[str, Path]:
     for child in sorted(folder.iterdir()):
         if child.is_dir() and (child / METRICS).is_file():
             runs[child.name] = child
+        elif child.is_dir():  # a study's sub-layouts (T0.5/vote, per-sample/dual-model)
+            for grandchild in sorted(child.iterdir()):
+                if grandchild.is_dir() and (grandchild / METRICS).is_file():
+                    runs[f"{child.name}/{grandchild.name}"] = grandchild
     if not runs:
         raise FileNotFoundError(f"no run (a folder with {METRICS}) in {folder}")
     return runs
@@ -136,6 +140,11 @@ def build_report(folder: Path, out: Optional[Path] = None, max_episodes: int = 2
     folder = Path(folder)
     runs = discover_runs(folder)
     metrics = {name: json.loads((path / METRICS).read_text()) for name, path in runs.items()}
+    # a run decided by controlled verifiers says so wherever it is named
+    labels = {name: name if metrics[name].get("verifiers", "model") == "model" else f"{name} [{metrics[name]['verifiers']}]"
+              for name in runs}
+    runs = {labels[name]: path for name, path in runs.items()}
+    metrics = {labels[name]: m for name, m in metrics.items()}
     traces = {}
     for name, path in runs.items():
         records = list(read_results(path / RESULTS).values())[:max_episodes]

@@ -202,8 +202,8 @@ def study_markdown(result: dict) -> str:
              "and on other candidates), comparable with q. SR and SPL with 95% bootstrap intervals; SR - vote is paired "
              "over the same episodes against vote at the same temperature.", "",
              "| row | verifier | q | T | candidates | episodes | SR | SPL | SR - vote | verified | candidate recall "
-             "| chose teacher (verified) | vote's pick teacher | TFV bal. acc | MEV bal. acc | ceiling SR |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| chose teacher (verified) | vote's pick teacher | TFV bal. acc | MEV bal. acc | ceiling SR | cand./verified |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         t = r["teacher"]
         vote = r["paired"].get("SR_minus_vote")
@@ -214,7 +214,7 @@ def study_markdown(result: dict) -> str:
             f"{t.get('verified', 0)} | {_pct(t.get('candidate_recall'))} | {_pct(t.get('verified_chose_teacher'))} | "
             f"{_pct(t.get('verified_top_voted_teacher'))} | {_pct(t.get('tfv_balanced_accuracy'))} | "
             f"{_pct(t.get('mev_balanced_accuracy'))} | "
-            f"{_pct(r['ceiling']['SR'])} |")
+            f"{_pct(r['ceiling']['SR'])} | {'-' if t.get('candidates_per_verified') is None else t['candidates_per_verified']} |")
     a = result["answers"]
     lines.append("")
     first = a.get("dual_beats_vote_by_margin")

@@ -50,8 +50,10 @@ from dvvln.agent import prompts
 from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import Observation, ObservationBuilder
+from dvvln.env.teacher import Teacher
 from dvvln.train.entities import EntityExtractor, occurs_in
 from dvvln.train.matching import EntityMatcher, ViewRef, pick_entity
+from dvvln.train.offpath import off_path_states
 
 NAVIGATION_TASKS = ("pred", "vm", "act", "cot")
 MEV_MASKS = ("random", "landmark")
@@ -72,8 +74,14 @@ class LabelConfig:
     tfv_negative_pick: str = "random"
     in_context_example: bool = False
     seed: int = 0
+    #: seeded deviations from the reference path per episode, and the teacher-labelled
+    #: states followed after each wrong move (train.offpath); 0 is expert states only
+    off_path: int = 0
+    off_path_follow: int = 2
 
     def __post_init__(self) -> None:
+        if self.off_path < 0 or self.off_path_follow < 1:
+            raise ValueError("off_path must be >= 0 and off_path_follow >= 1")
         unknown = [t for t in self.tasks if t not in NAVIGATION_TASKS]
         if unknown:
             raise ValueError(f"unknown label tasks {unknown}: expected some of {NAVIGATION_TASKS}")
@@ -110,6 +118,8 @@ class StepLabel:
     entities: list[str]
     landmark: str = ""
     landmark_source: str = ""
+    #: the deviation an off-path state comes from (train.offpath); None on the path
+    deviation: Optional[int] = None
 
     @property
     def option_texts(self) -> list[str]:
@@ -134,9 +144,11 @@ class LabelStats:
     landmark_sources: Counter = field(default_factory=Counter)
     missing_captions: int = 0
     skip_reasons: Counter = field(default_factory=Counter)
+    off_path_steps: int = 0
 
     def as_dict(self) -> dict:
         return {
+            "off_path_steps": self.off_path_steps,
             "episodes": self.episodes,
             "skipped_episodes": self.skipped_episodes,
             "steps": self.steps,
@@ -218,6 +230,7 @@ class LabelBuilder:
         self.config = config or LabelConfig()
         self.chunk_episodes = chunk_episodes
         self.stats = LabelStats()
+        self.teacher = Teacher()
 
     # -- labels ---------------------------------------------------------------
     def label_steps(self, episodes: Sequence[Episode]) -> list[StepLabel]:
@@ -236,6 +249,12 @@ class LabelBuilder:
             for t, (observation, letter, history, view) in enumerate(replay):
                 self.stats.missing_captions += observation.missing_captions
                 steps.append(StepLabel(episode, t, observation, history, letter, view, list(entities)))
+            if self.config.off_path:
+                for state in off_path_states(episode, replay, self.graphs, self.observations, self.teacher,
+                                             self.config.off_path, self.config.off_path_follow, self.config.seed):
+                    self.stats.off_path_steps += 1
+                    steps.append(StepLabel(episode, state.step, state.observation, state.history, state.letter,
+                                           state.next_view, list(entities), deviation=state.deviation))
         with_entities = [s for s in steps if s.entities]
         scores = self.matcher.scores([(s.entities, s.next_view) for s in with_entities])
         for step, values in zip(with_entities, scores):
@@ -272,6 +291,7 @@ class LabelBuilder:
             "n_options": len(step.observation.options),
             "directions": [o.direction for o in step.observation.options],
             "option_order": step.observation.order,
+            **({"off_path": True, "deviation": step.deviation} if step.deviation is not None else {}),
         }
 
     def navigation_records(self, step: StepLabel) -> list[dict]:
@@ -292,7 +312,8 @@ class LabelBuilder:
         plans = []
         queries = []
         for step in steps:
-            rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}")
+            off = "" if step.deviation is None else f":off{step.deviation}"
+            rng = random.Random(f"{config.seed}:{step.episode.episode_id}:{step.step}{off}")
             negatives = pick_tfv_negatives(step.observation.options, step.gt_letter, config, rng)
             if config.mev_mask == "landmark":
                 masked = [step.landmark] if step.landmark_source == "instruction" and config.mev_entities > 0 \
