@@ -42,7 +42,7 @@ def test_true_false_parser(text, verdict):
 
 
 def test_lexical_entities_and_window():
-    entities = LexicalEntityExtractor().extract("Walk past the sofa, turn left at the blue painting and stop by the bathroom door.")
+    entities = LexicalEntityExtractor().extract(["Walk past the sofa, turn left at the blue painting and stop by the bathroom door."])[0]
     assert entities == ["sofa", "blue painting", "bathroom door"]
     assert salient_entities(entities, 0, 2) == ["sofa", "blue painting"]
     assert salient_entities(entities, 5, 2) == ["blue painting", "bathroom door"]

@@ -334,3 +334,28 @@ def test_study_writes_its_rows_table_and_figure_and_resumes_from_the_memo(line_w
     again = study_verifiers(backend, data, EvalSettings(), tmp_path / "s", qualities=[0.5, 1.0],
                             temperatures=[0.2, 0.8], per_sample=True)
     assert backend.usage.calls == calls and again["rows"] == result["rows"]
+
+
+# -- entity extractors behind the one protocol --------------------------------------
+
+@pytest.mark.parametrize("name", ["lexical", "spacy"])
+def test_mev_masks_real_entities_with_each_extractor(line_world, name):
+    """--entities spacy once handed the navigator's one string to a batch extractor, which
+    read it character by character: MEV found no entity and masked nothing."""
+    from dvvln.eval.setup import make_extractor
+
+    seen = []
+    backend = RuleBackend(nav=lambda p: [cot("B"), cot("C")],
+                          mev=lambda letter, i, p: seen.append(p) or " sofa")
+    settings = EvalSettings(selector="mev", entities=name, K=2, P=1)
+    from dvvln.eval.setup import make_navigator
+
+    nav = make_navigator(backend, settings)
+    context = _contexts(line_world, nav)[0]
+    assert "sofa" in context.entities and all(len(e) > 2 for e in context.entities)
+    nav.decide([context])
+    assert seen and all("[MASK]" in p and "sofa" not in p.split("Instruction:")[-1].split("\n")[0] for p in seen)
+    with pytest.raises(TypeError, match="list of instructions"):
+        make_extractor(name).extract("Walk past the sofa.")
+    with pytest.raises(ValueError, match="unknown entity extractor"):
+        EvalSettings(entities="nouns")

@@ -1,9 +1,11 @@
-"""Instruction landmarks for Masked-Entity Verification.
+"""Instruction landmarks for Masked-Entity Verification and for training labels.
 
-An extractor returns the landmark phrases of an instruction in order of appearance.
-The agent layer ships a dependency-free lexical extractor; the spaCy noun-phrase and
-LLM-prompt extractors of :mod:`dvvln.train.entities` implement the same protocol and
-are wired in by the evaluation layer.
+The one extractor protocol of the project: ``extract(instructions)`` takes a batch of
+instructions and returns, for each, its landmark phrases in order of appearance. The
+agent layer ships a dependency-free lexical extractor; the spaCy noun-phrase and
+LLM-prompt extractors of :mod:`dvvln.train.entities` implement the same protocol (the
+label builder batches whole chunks of episodes through them; the navigator asks for
+one instruction at a time and caches the answer).
 """
 
 from __future__ import annotations
@@ -31,10 +33,19 @@ _SPLIT = re.compile(r"[,.;:!?()\"]")
 
 
 class EntityExtractor(Protocol):
+    """Turns instructions into lists of landmark phrases (lowercase, in order of mention)."""
+
     name: str
 
-    def extract(self, instruction: str) -> list[str]:
+    def extract(self, instructions: Sequence[str]) -> list[list[str]]:
         ...
+
+
+def instruction_batch(instructions: Sequence[str]) -> list[str]:
+    """The protocol's input, checked: a single string would be read character by character."""
+    if isinstance(instructions, str):
+        raise TypeError("EntityExtractor.extract takes a list of instructions, not one string")
+    return [" ".join(text.split()) for text in instructions]
 
 
 class LexicalEntityExtractor:
@@ -45,7 +56,10 @@ class LexicalEntityExtractor:
     def __init__(self, max_words: int = 3):
         self.max_words = max_words
 
-    def extract(self, instruction: str) -> list[str]:
+    def extract(self, instructions: Sequence[str]) -> list[list[str]]:
+        return [self.phrases(instruction) for instruction in instruction_batch(instructions)]
+
+    def phrases(self, instruction: str) -> list[str]:
         found: list[str] = []
         for chunk in _SPLIT.split(instruction):
             run: list[str] = []

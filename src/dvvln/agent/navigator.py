@@ -102,7 +102,7 @@ class Navigator:
     def entities(self, instruction: str) -> list[str]:
         cached = self._entity_cache.get(instruction)
         if cached is None:
-            cached = self.extractor.extract(instruction)
+            cached = list(self.extractor.extract([instruction])[0])
             self._entity_cache[instruction] = cached
         return cached
 

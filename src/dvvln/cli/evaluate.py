@@ -33,7 +33,7 @@ VTempOpt = typer.Option(1.0, "--verify-temperature", help="Temperature of verifi
 CaptionsOpt = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized, navgpt, navcot.")
 CaptionWordsOpt = typer.Option(12, "--caption-words", help="Cut option captions to N words (0 = whole); match the adapter's training labels.")
 BatchOpt = typer.Option(None, "--batch-episodes", help="Episodes advanced in lock step (default: all).")
-EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical or spacy.")
+EntitiesOpt = typer.Option("lexical", "--entities", help="Entity extractor for MEV: lexical, spacy (noun chunks) or llm (the backend, prompted).")
 ThreadsOpt = typer.Option(None, "--threads", help="CPU threads for the local backend.")
 ExampleOpt = typer.Option(None, "--example/--no-example", help="Include the in-context example in navigation prompts (default: as the adapter was trained; with no adapter, yes).")
 AutocastOpt = typer.Option(

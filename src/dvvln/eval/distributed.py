@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
-from dvvln.eval.runner import RESULTS, EvalRunner, _repair_tail, read_results, warn_on_other_numerics
+from dvvln.eval.runner import RESULTS, EvalRunner, _repair_tail, check_verifiers, read_results, warn_on_other_numerics
 from dvvln.eval.setup import EvalData, EvalSettings, make_backend, make_navigator
 from dvvln.llm.base import TokenUsage
 
@@ -340,6 +340,7 @@ def run_sharded(
     wanted = {e.episode_id for e in eval_data.episodes}
     if len(wanted) != len(eval_data.episodes):
         raise ValueError("episode ids are not unique; sharding needs one id per episode")
+    check_verifiers(out / RESULTS, read_results(out / RESULTS).values(), settings.verifiers)
     sink = ResultSink(out, wanted)
     resumed = len(sink.done)
     recovered = merge_shard_files(out, sink)

@@ -172,6 +172,16 @@ def warn_on_other_numerics(results_path: Path, earlier: Iterable[dict], current:
                       "trajectories than one uninterrupted run would", RuntimeWarning, stacklevel=stacklevel)
 
 
+def check_verifiers(results_path: Path, records: Iterable[dict], verifiers: str) -> None:
+    """Refuse to add episodes to a results file whose episodes another kind of verifier
+    decided: a controlled-verifier run is never mixed into a model run, or the reverse."""
+    other = Counter(r.get("verifiers", "model") for r in records if r.get("verifiers", "model") != verifiers)
+    if other:
+        found = ", ".join(f"{count} by {label}" for label, count in sorted(other.items()))
+        raise ValueError(f"{results_path}: its finished episodes were verified {found}, but this run's "
+                         f"verifiers are {verifiers}: use another --out")
+
+
 class EvalRunner:
     def __init__(
         self,
@@ -341,18 +351,9 @@ class EvalRunner:
         atomic_write_json(self.out_dir / METRICS, metrics)
         return metrics
 
-    def check_verifiers(self, done: dict[str, dict]) -> None:
-        """Refuse to add episodes to a results file whose episodes another kind of verifier
-        decided: a controlled-verifier run is never mixed into a model run, or the reverse."""
-        other = Counter(r.get("verifiers", "model") for r in done.values() if r.get("verifiers", "model") != self.verifiers)
-        if other:
-            found = ", ".join(f"{count} by {label}" for label, count in sorted(other.items()))
-            raise ValueError(f"{self.results_path}: its finished episodes were verified {found}, but this run's "
-                             f"verifiers are {self.verifiers}: use another --out")
-
     def run(self) -> RunSummary:
         done = read_results(self.results_path)
-        self.check_verifiers(done)
+        check_verifiers(self.results_path, done.values(), self.verifiers)
         pending = self.pending(done)
         resumed = len(self.episodes) - len(pending)
         current = getattr(self.navigator.backend, "numerics", None)

@@ -61,6 +61,9 @@ def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
     )
 
 
+ENTITY_EXTRACTORS = ("lexical", "spacy", "llm")
+
+
 @dataclass
 class EvalSettings:
     dataset: str = "r2r"
@@ -103,6 +106,8 @@ class EvalSettings:
     def __post_init__(self) -> None:
         self.tfv = verifier_label(self.tfv, "--tfv")
         self.mev = verifier_label(self.mev, "--mev")
+        if self.entities not in ENTITY_EXTRACTORS:
+            raise ValueError(f"unknown entity extractor {self.entities!r}: use {', '.join(ENTITY_EXTRACTORS)}")
         make_selector(self.selector, K=self.K, P=self.P, R=self.R, tfv=self.tfv, mev=self.mev)  # names and pairings
         if self.candidates not in CANDIDATE_RULES:
             raise ValueError(f"unknown candidate rule {self.candidates!r}: choose from {', '.join(CANDIDATE_RULES)}")
@@ -147,14 +152,23 @@ def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
     return EvalData(root, episodes, graphs, observer, bbox)
 
 
-def make_extractor(name: str) -> EntityExtractor:
+def make_extractor(name: str, backend: Optional[LLMBackend] = None) -> EntityExtractor:
+    """MEV's landmark extractor: ``lexical`` (no dependency), ``spacy`` (noun chunks; the
+    ``train`` extra) or ``llm`` (the navigator's own backend, prompted for the landmarks,
+    with the lexical extractor where it finds none)."""
     if name == "lexical":
         return LexicalEntityExtractor()
     if name == "spacy":
         from dvvln.train.entities import SpacyEntityExtractor
 
         return SpacyEntityExtractor()
-    raise ValueError(f"unknown entity extractor {name!r}: use lexical or spacy")
+    if name == "llm":
+        if backend is None:
+            raise ValueError("the llm entity extractor needs a backend")
+        from dvvln.train.entities import LLMEntityExtractor
+
+        return LLMEntityExtractor(backend, fallback=LexicalEntityExtractor())
+    raise ValueError(f"unknown entity extractor {name!r}: use {', '.join(ENTITY_EXTRACTORS)}")
 
 
 def prompt_example_for(backend: LLMBackend, settings: EvalSettings) -> bool:
@@ -205,7 +219,7 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
                              in_context_example=prompt_example_for(backend, settings), seed=settings.seed,
                              greedy_candidate=settings.greedy_candidate,
                              option_order=option_order_for(backend, settings), candidates=settings.candidates)
-    return Navigator(backend, selector, extractor or make_extractor(settings.entities), config)
+    return Navigator(backend, selector, extractor or make_extractor(settings.entities, backend), config)
 
 
 def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,

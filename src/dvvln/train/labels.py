@@ -51,7 +51,8 @@ from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import Observation, ObservationBuilder
 from dvvln.env.teacher import Teacher
-from dvvln.train.entities import EntityExtractor, occurs_in
+from dvvln.agent.entities import EntityExtractor
+from dvvln.train.entities import occurs_in
 from dvvln.train.matching import EntityMatcher, ViewRef, pick_entity
 from dvvln.train.offpath import off_path_states
 
