@@ -128,6 +128,9 @@ def train(
     threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch (default: torch's choice)."),
     val_accuracy: int = typer.Option(0, "--val-accuracy", help="After training, greedy step accuracy on the first N cot/act records of --val."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    packing: bool = typer.Option(False, "--packing/--no-packing",
+                                 help="Shared-prefix packing: a step's records that share the navigation prompt (CoT, "
+                                      "TFV) train as one row with the prompt once; the same loss (docs/training.md)."),
 ) -> None:
     """Parameter-efficient training on CoT records: loss on target tokens only, AdamW with
     warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
@@ -144,7 +147,7 @@ def train(
             batch_size=batch_size, grad_accum=grad_accum, max_length=max_length, autocast=autocast,
             seed=seed, resume=resume, save_every=save_every, eval_every=eval_every, val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
-            max_resident_gb=max_resident_gb, command=command_line(),
+            max_resident_gb=max_resident_gb, packing=packing, command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [
             run_train(config, progress=progress, log=typer.echo)

@@ -56,6 +56,7 @@ from dvvln.train.data import (
     tasks_for,
     tokenize_records,
 )
+from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
 
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 STATE_FILE = "trainer_state.pt"
@@ -106,6 +107,9 @@ class TrainConfig:
     #: stop at the first checkpoint after the process holds more than this (GB); a
     #: later --resume continues bit for bit (not part of the resume key)
     max_resident_gb: Optional[float] = None
+    #: shared-prefix packing (train.packing): the records of a step that share the
+    #: navigation prompt train as one row; same loss, the prompt computed once
+    packing: bool = False
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -131,7 +135,7 @@ class TrainConfig:
             "model", "method", "stage", "tasks", "init", "steps", "epochs", "lr", "weight_decay",
             "decay_1d", "warmup", "min_lr_ratio", "batching", "batch_tokens", "batch_size",
             "max_batch_size", "grad_accum", "max_length", "max_grad_norm", "autocast", "seed",
-            "limit", "lora_r", "lora_alpha", "lora_dropout",
+            "limit", "lora_r", "lora_alpha", "lora_dropout", "packing",
         )
         data = asdict(self)
         return {k: (list(data[k]) if isinstance(data[k], tuple) else data[k]) for k in keys}
@@ -520,7 +524,13 @@ def train(
     if config.val:
         val_records = read_records(config.val, tasks=tasks, limit=config.val_limit)
         val_examples, _ = tokenize_records(val_records, tokenizer, config.max_length, source=config.val)
-    lengths = [len(e) for e in examples]
+    # what a micro-batch is made of: examples, or shared-prefix rows of several
+    units: Sequence = pack_examples(records, examples) if config.packing else examples
+    if config.packing:
+        log(f"packing: {len(examples):,} records in {len(units):,} rows, "
+            f"{sum(len(u) for u in units):,} tokens instead of {sum(len(e) for e in examples):,}")
+    mask_kind = mask_kind_for(model)
+    lengths = [len(u) for u in units]
     schedule = _Schedule(lengths, config)
     micro_per_epoch = schedule.per_epoch
     total_steps = total_steps_for(config, micro_per_epoch)
@@ -556,14 +566,19 @@ def train(
     try:
         for step in range(start_step, total_steps):
             window = [schedule.micro_batch(step * config.grad_accum + k) for k in range(config.grad_accum)]
-            target_tokens = sum(examples[i].target_len for batch in window for i in batch)
+            target_tokens = sum(units[i].target_len for batch in window for i in batch)
             started = time.perf_counter()
             optimizer.zero_grad(set_to_none=True)
             step_loss = 0.0
             step_tokens = 0
             for batch in window:
-                chosen = [examples[i] for i in batch]
-                loss_sum, _ = target_loss_sum(model, collate(chosen, pad_id), config.autocast, config.device)
+                chosen = [units[i] for i in batch]
+                if config.packing:
+                    decoder, head = _parts(model)
+                    loss_sum, _ = packed_loss_sum(model, collate_packed(chosen, pad_id, mask_kind), decoder, head,
+                                                  autocast_context(config.autocast, config.device), config.device)
+                else:
+                    loss_sum, _ = target_loss_sum(model, collate(chosen, pad_id), config.autocast, config.device)
                 (loss_sum / target_tokens).backward()
                 step_loss += float(loss_sum.detach())
                 step_tokens += sum(len(e) for e in chosen)

@@ -1,0 +1,111 @@
+"""Shared-prefix packing: the same loss and gradients as training each record alone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dvvln.agent import prompts
+from dvvln.train.data import collate, tokenize_records
+from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.trainer import _parts, autocast_context, target_loss_sum
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+OPTIONS = ["A. stop", "B. go forward to <a hallway with a sofa>", "C. turn left to <a kitchen>", "D. go back to <a door>"]
+INSTRUCTION = "Walk past the sofa, turn left into the kitchen and stop by the table."
+
+
+def step_records(step: int, history: list[str]) -> list[dict]:
+    """One step's CoT record, its TFV True and two TFV False records, and an MEV record."""
+    base = {"episode_id": "7_0", "step": step}
+    nav = prompts.build_task_prompt("cot", INSTRUCTION, OPTIONS, history)
+    records = [dict(base, task="cot", prompt=nav, target=prompts.cot_target("sofa", "B"))]
+    for letter, landmark, label in (("B", "sofa", True), ("C", "kitchen", False), ("D", "door", False)):
+        candidate = prompts.cot_target(landmark, letter).strip()
+        records.append(dict(base, task="tfv", prompt=prompts.build_tfv_prompt(INSTRUCTION, OPTIONS, history, candidate),
+                            target=prompts.tfv_target(label)))
+    masked = prompts.mask_entity(INSTRUCTION, "sofa")
+    records.append(dict(base, task="mev", prompt=prompts.build_mev_prompt(masked, OPTIONS, history, OPTIONS[1]),
+                        target=prompts.mev_target("sofa")))
+    return records
+
+
+def _loss_and_grads(model, fn):
+    model.zero_grad(set_to_none=True)
+    loss, count = fn()
+    (loss / count).backward()
+    grads = {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None}
+    return float(loss.detach()), count, grads
+
+
+def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
+    from dvvln.llm.adapters import apply_normbias, load_causal_lm, mark_normbias_trainable
+
+    model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
+    apply_normbias(model)
+    mark_normbias_trainable(model)
+    torch.manual_seed(0)
+    with torch.no_grad():  # non-zero biases, so the bias gradients are not trivially alike
+        for name, parameter in model.named_parameters():
+            if parameter.requires_grad:
+                parameter.add_(0.05 * torch.randn_like(parameter))
+    records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
+    examples, _ = tokenize_records(records, tokenizer, max_length=2048)
+    rows = pack_examples(records, examples)
+    # per step: CoT and the three TFV records share the navigation prompt; MEV stands alone
+    assert sorted(len(r.members) for r in rows) == [1, 1, 4, 4]
+    assert sum(len(r) for r in rows) < 0.6 * sum(len(e) for e in examples)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+    decoder, head = _parts(model)
+    unpacked = _loss_and_grads(model, lambda: target_loss_sum(model, collate(examples, pad)))
+    packed = _loss_and_grads(model, lambda: packed_loss_sum(
+        model, collate_packed(rows, pad, mask_kind_for(model)), decoder, head, autocast_context("none")))
+    assert packed[1] == unpacked[1] == sum(e.target_len for e in examples)
+    assert packed[0] == pytest.approx(unpacked[0], rel=1e-5)
+    assert set(packed[2]) == set(unpacked[2]) and len(packed[2]) > 10
+    for name, grad in unpacked[2].items():
+        assert torch.allclose(packed[2][name], grad, rtol=1e-4, atol=1e-6), name
+    # and the float (eager) mask gives the same loss
+    eager = packed_loss_sum(model, collate_packed(rows, pad, "float"), decoder, head, autocast_context("none"))[0]
+    assert float(eager.detach()) == pytest.approx(unpacked[0], rel=1e-5)
+
+
+def test_a_branch_never_sees_another_branch():
+    from dvvln.train.data import Example
+
+    examples = [Example([1, 2, 3, 4, 5, 6], 4, "cot"), Example([1, 2, 3, 4, 7, 8, 9], 5, "tfv")]
+    records = [{"episode_id": "e", "step": 0}, {"episode_id": "e", "step": 0}]
+    (row,) = pack_examples(records, examples, min_shared=4)
+    assert row.input_ids == [1, 2, 3, 4, 5, 6, 7, 8, 9] and row.position_ids == [0, 1, 2, 3, 4, 5, 4, 5, 6]
+    # targets: 5 and 6 of the first (from positions 3 and 4), 8 and 9 of the second (from 6 and 7)
+    assert list(zip(row.sources, row.targets)) == [(3, 5), (4, 6), (6, 8), (7, 9)]
+    mask = collate_packed([row], 0)["attention_mask"][0, 0]
+    assert mask[6, :4].all() and not mask[6, 4:6].any() and mask[6, 6]  # branch 2 sees the prefix, not branch 1
+    assert mask[5, 4] and not mask[4, 5]
+
+
+def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path):
+    """One optimizer step over the same records in one micro-batch: the same loss and,
+    after the step, the same weights; the run records that it packed."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from dvvln.train.trainer import TrainConfig, train
+
+    records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
+    path = tmp_path / "train.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    results = {}
+    for packing in (False, True):
+        config = TrainConfig(train=str(path), out=str(tmp_path / f"packing-{packing}"), model=str(tiny_llama),
+                             tasks=("cot", "tfv", "mev"), steps=1, lr=1e-2, warmup=0, batch_tokens=100_000,
+                             autocast="none", packing=packing)
+        results[packing] = train(config, progress=False, log=lambda *_: None)
+    assert results[True].final_loss == pytest.approx(results[False].final_loss, rel=1e-5)
+    weights = [load_file(str(results[p].adapter / "adapter.safetensors")) for p in (False, True)]
+    assert set(weights[0]) == set(weights[1])
+    for name in weights[0]:
+        assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-6), name
+    assert json.loads((tmp_path / "packing-True" / "train_config.json").read_text())["packing"] is True
