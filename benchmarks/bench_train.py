@@ -2,6 +2,7 @@
 against a naive fp32 loop, measured in the same process on the same examples.
 
     .venv/bin/python benchmarks/bench_train.py [--examples 48] [--episodes 40] [--ablate]
+    .venv/bin/python benchmarks/bench_train.py --packing [--steps 24] [--tfv-negatives 3]
 
 Examples are real CoT step records (R2R train via ../shared/data or $DVVLN_DATA, or a
 synthetic world passed with --data), built with `dvvln.train.labels`.
@@ -38,14 +39,16 @@ from dvvln.train.data import collate, plan_batches, tokenize_records
 from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
 from dvvln.train.matching import LexicalMatcher
-from dvvln.train.trainer import target_loss_sum
+from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.trainer import _parts, autocast_context, target_loss_sum
 
 
-def build_records(root: Path, episodes: int, in_context_example: bool) -> list[dict]:
+def build_records(root: Path, episodes: int, in_context_example: bool, **label_options) -> list[dict]:
     chosen = load_episodes(root, "r2r", "train")[:episodes]
     builder = LabelBuilder(
         GraphStore(connectivity_dir(root)), ObservationBuilder(NavGPTCaptions(root, summarized=True)),
-        SpacyEntityExtractor(), LexicalMatcher(), LabelConfig(tasks=("cot",), in_context_example=in_context_example),
+        SpacyEntityExtractor(), LexicalMatcher(),
+        LabelConfig(tasks=("cot",), in_context_example=in_context_example, **label_options),
     )
     return list(builder.records(chosen))
 
@@ -125,6 +128,77 @@ def measure(configs: list[Config]) -> None:
                 config.step(config.batches[config.done])
 
 
+class PackedConfig(Config):
+    """The same records as shared-prefix rows (train.packing), batched under the same token budget."""
+
+    def __init__(self, name, model, tokenizer, records, *, autocast, batch_tokens):
+        self.name, self.model, self.autocast, self.target_head = name, model, autocast, True
+        chosen, _ = tokenize_records(records, tokenizer, max_length=2048)
+        rows = pack_examples(records, chosen)
+        lengths = [len(r) for r in rows]
+        plan = plan_batches(lengths, seed=0, epoch=0, batching="bucket", batch_tokens=max(batch_tokens, max(lengths)),
+                            max_batch_size=64)
+        kind = mask_kind_for(model)
+        self.batches = [collate_packed([rows[i] for i in b], tokenizer.pad_token_id, kind) for b in plan]
+        self.examples, self.mean_len = len(chosen), sum(lengths) / len(lengths)
+        self.rows = len(rows)
+        self.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+        self.seconds = 0.0
+        self.real = self.padded = 0
+        self.peak_gib = 0.0
+        self.done = 0
+        self._parts = _parts(model)
+
+    def step(self, batch, timed: bool = True) -> None:
+        _reset_peak()
+        started = time.perf_counter()
+        self.optimizer.zero_grad(set_to_none=True)
+        decoder, head = self._parts
+        loss, count = packed_loss_sum(self.model, batch, decoder, head, autocast_context("bf16" if self.autocast else "none"))
+        (loss / count).backward()
+        self.optimizer.step()
+        if timed:
+            self.seconds += time.perf_counter() - started
+            self.real += int((batch["position_ids"] >= 0).sum())
+            self.padded += batch["input_ids"].numel()
+            self.done += 1
+        self.peak_gib = max(self.peak_gib, _peak_gib())
+
+
+def packing_main(args, root: Path) -> int:
+    """The current loop against the packed one on the same real R2R steps' records: per
+    step its CoT record, its TFV records (True, and --tfv-negatives False ones) and its
+    MEV record, the shape of a verifier-led training mix."""
+    from dvvln.llm.hf import cpu_has_fast_bf16
+
+    records = build_records(root, args.episodes, in_context_example=False, verifier=True,
+                            tfv_negatives=args.tfv_negatives)
+    steps = sorted({(r["episode_id"], r["step"]) for r in records})[: args.steps]
+    wanted = set(steps)
+    records = [r for r in records if (r["episode_id"], r["step"]) in wanted]
+    autocast = cpu_has_fast_bf16() if args.autocast == "auto" else args.autocast == "on"
+    model, tokenizer = load_causal_lm("embedded", dtype="fp32")
+    apply_normbias(model)
+    mark_normbias_trainable(model)
+    model.train()
+    tasks = {t: sum(r["task"] == t for r in records) for t in ("cot", "tfv", "mev")}
+    print(f"SmolLM2-135M bias tuning, {torch.get_num_threads()} threads, bf16 autocast {'on' if autocast else 'off'}; "
+          f"{len(steps)} real R2R train steps, {len(records)} records ({tasks})")
+    unpacked = Config("unpacked: bucketed, target head", model, tokenizer, records, batching="bucket",
+                      autocast=autocast, target_head=True, examples=len(records), batch_size=8,
+                      batch_tokens=args.batch_tokens)
+    packed = PackedConfig("packed: shared-prefix rows", model, tokenizer, records, autocast=autocast,
+                          batch_tokens=args.batch_tokens)
+    measure([unpacked, packed])
+    for config in (unpacked, packed):
+        r = config.result()
+        print(f"{config.name:32s} {r['examples_s']:6.2f} records/s {r['tok_s']:6.0f} tok/s  {r['batches']} batches, "
+              f"mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
+    print(f"rows: {packed.rows} for {len(records)} records")
+    print(f"packed/unpacked records per second: {packed.result()['examples_s'] / unpacked.result()['examples_s']:.2f}")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=None, help="data root (default: $DVVLN_DATA or ../shared/data)")
@@ -134,10 +208,18 @@ def main() -> int:
     parser.add_argument("--batch-tokens", type=int, default=3072, help="optimized padded-token budget per batch")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--ablate", action="store_true", help="also measure each lever on its own")
+    parser.add_argument("--packing", action="store_true",
+                        help="instead: the current loop against shared-prefix packing on the same records")
+    parser.add_argument("--steps", type=int, default=24, help="--packing: R2R steps whose records are trained on")
+    parser.add_argument("--tfv-negatives", type=int, default=3, help="--packing: TFV False records per step")
+    parser.add_argument("--autocast", choices=("auto", "on", "off"), default="auto",
+                        help="--packing: bf16 autocast (auto: where the CPU has native bf16)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     root = resolve_data_root(args.data)
+    if args.packing:
+        return packing_main(args, root)
     long_records = build_records(root, args.episodes, in_context_example=True)
     short_records = build_records(root, args.episodes, in_context_example=False)
     if len(short_records) < args.examples:
