@@ -359,3 +359,24 @@ def test_mev_masks_real_entities_with_each_extractor(line_world, name):
         make_extractor(name).extract("Walk past the sofa.")
     with pytest.raises(ValueError, match="unknown entity extractor"):
         EvalSettings(entities="nouns")
+
+
+@pytest.mark.parametrize("field, value, message", [("K", 0, "--K must be >= 1"), ("P", -1, "--P must be >= 1"),
+                                                   ("R", 0, "--R must be >= 1"), ("limit", 0, "--limit"),
+                                                   ("selector", "bogus", "unknown selector"),
+                                                   ("candidates", "each", "unknown candidate rule")])
+def test_settings_refuse_bad_values_before_anything_loads(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        EvalSettings(**{field: value})
+
+
+def test_eval_refuses_a_bad_option_before_the_model_loads(line_world, tmp_path):
+    from typer.testing import CliRunner
+
+    from dvvln.cli import app
+
+    for option in (["--K", "0"], ["--selector", "bogus"], ["--tfv", "oracle:2"]):
+        result = CliRunner().invoke(app, ["eval", "--data", str(line_world), "--out", str(tmp_path / "x"),
+                                          "--model", str(tmp_path / "no-such-model"), *option])
+        assert result.exit_code == 2 and "Traceback" not in result.output and "no-such-model" not in result.output
+        assert not (tmp_path / "x").exists()

@@ -106,6 +106,13 @@ class EvalSettings:
     def __post_init__(self) -> None:
         self.tfv = verifier_label(self.tfv, "--tfv")
         self.mev = verifier_label(self.mev, "--mev")
+        for name, value, low in (("K", self.K, 1), ("P", self.P, 1), ("R", self.R, 1),
+                                 ("max_new_tokens", self.max_new_tokens, 1), ("limit", self.limit, 1),
+                                 ("batch_episodes", self.batch_episodes, 1)):
+            if value is not None and value < low:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
+        if self.temperature < 0 or self.verify_temperature < 0 or not 0 < self.top_p <= 1:
+            raise ValueError("temperatures must be >= 0 and top-p in (0, 1]")
         if self.entities not in ENTITY_EXTRACTORS:
             raise ValueError(f"unknown entity extractor {self.entities!r}: use {', '.join(ENTITY_EXTRACTORS)}")
         make_selector(self.selector, K=self.K, P=self.P, R=self.R, tfv=self.tfv, mev=self.mev)  # names and pairings
