@@ -94,3 +94,35 @@ def test_duplicate_ids_rejected(tmp_path):
 def test_unknown_split_is_clear(line_world):
     with pytest.raises(FileNotFoundError, match="R2R_nope.json"):
         load_episodes(line_world, "r2r", "nope")
+
+
+def test_scan_disjoint_holdout_split_is_cut_from_train_by_house(tmp_path):
+    import json
+
+    import pytest
+
+    from dvvln.env.datasets import HOLDOUT_SCANS, load_episodes
+    from dvvln.env.errors import DataFormatError
+
+    (tmp_path / "R2R").mkdir()
+    records = [{"scan": scan, "path_id": i, "path": ["a", "b"], "heading": 0.0, "distance": 2.0,
+                "instructions": ["go", "walk"]} for i, scan in enumerate([HOLDOUT_SCANS[1], "otherScan01", HOLDOUT_SCANS[4]])]
+    (tmp_path / "R2R" / "R2R_train.json").write_text(json.dumps(records))
+    holdout = load_episodes(tmp_path, "r2r", "train-holdout")
+    rest = load_episodes(tmp_path, "r2r", "train-rest")
+    assert {e.scan for e in holdout} == {HOLDOUT_SCANS[1], HOLDOUT_SCANS[4]} and len(holdout) == 4
+    assert {e.scan for e in rest} == {"otherScan01"} and len(rest) == 2
+    (tmp_path / "R2R" / "R2R_train.json").write_text(json.dumps(records[1:2]))
+    with pytest.raises(DataFormatError, match="none of the holdout scans"):
+        load_episodes(tmp_path, "r2r", "train-holdout")
+
+
+@pytest.mark.realdata
+def test_the_holdout_houses_of_real_r2r_train(real_data):
+    from dvvln.env.datasets import HOLDOUT_SCANS, load_episodes
+
+    train = load_episodes(real_data, "r2r", "train")
+    holdout = load_episodes(real_data, "r2r", "train-holdout")
+    rest = load_episodes(real_data, "r2r", "train-rest")
+    assert len(holdout) == 1654 and {e.scan for e in holdout} == set(HOLDOUT_SCANS)
+    assert not {e.scan for e in rest} & set(HOLDOUT_SCANS) and len(rest) + len(holdout) == len(train)

@@ -190,15 +190,37 @@ def load_annotations(path: Path | str, dataset: str = "r2r") -> list[Episode]:
     return episodes
 
 
+HOLDOUT_SCANS = ("1pXnuDYAj8r", "S9hNv5qa7GM", "ULsKaCPVFJR", "mJXqzFtmKg4", "rPc6DW4iMge", "sKLMLpTHeUy")
+"""The scan-disjoint validation houses: six of R2R train's 61 scans, drawn once with
+``random.Random(0).sample(sorted(scans), 6)`` (R2R train: 551 paths, 1,654 episodes).
+Choices about training (methods, mixes, schedules) are made on ``train-holdout``; an
+adapter trained on ``train-rest`` never saw these houses. val_seen also has paths in
+them, so for such an adapter val_seen is partly unseen."""
+
+DERIVED_SPLITS = {"train-holdout": ("train", True), "train-rest": ("train", False)}
+"""Splits cut from a file by scan: name -> (the split file, keep the holdout scans)."""
+
+
 def load_episodes(
     root: Path | str,
     dataset: str = "r2r",
     split: str = "val_seen",
     annotations: Optional[Path | str] = None,
 ) -> list[Episode]:
-    """Episodes of a split under a data root; ``annotations`` overrides the split file."""
-    file = Path(annotations) if annotations is not None else layout.split_file(Path(root), dataset, split)
-    return load_annotations(file, dataset)
+    """Episodes of a split under a data root; ``annotations`` overrides the split file.
+
+    ``train-holdout`` and ``train-rest`` are train's episodes in and outside the
+    :data:`HOLDOUT_SCANS` houses."""
+    source, keep = DERIVED_SPLITS.get(split, (split, None))
+    file = Path(annotations) if annotations is not None else layout.split_file(Path(root), dataset, source)
+    episodes = load_annotations(file, dataset)
+    if keep is None:
+        return episodes
+    chosen = [e for e in episodes if (e.scan in HOLDOUT_SCANS) == keep]
+    if keep and not chosen:
+        raise DataFormatError(f"split {split}: none of the holdout scans ({', '.join(HOLDOUT_SCANS)}) occurs",
+                              file=file)
+    return chosen
 
 
 def select(episodes: Iterable[Episode], limit: Optional[int] = None, ids: Optional[set[str]] = None) -> list[Episode]:
