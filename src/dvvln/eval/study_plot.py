@@ -22,8 +22,8 @@ def plot_study(result: dict, path: Path) -> Path:
     base_t = vote["temperature"] if vote else None
     base = [r for r in rows if r["candidates"] == "per-action" and r["temperature"] in (base_t, 0.0)]
     temps = sorted({r["temperature"] for r in rows if r["selector"] == "vote"})
-    panels = 2 if len(temps) > 1 else 1
-    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 3.6), dpi=120, squeeze=False)
+    panels = 3 if len(temps) > 1 else 2
+    fig, axes = plt.subplots(1, panels, figsize=(4.6 * panels, 3.8), dpi=120, squeeze=False)
     ax = axes[0][0]
     for name, color in (("greedy", "tab:gray"), ("vote", "tab:orange")):
         r = next((x for x in base if x["name"] == name), None)
@@ -50,11 +50,32 @@ def plot_study(result: dict, path: Path) -> Path:
     ax.set_xlabel("verifier accuracy q (%; model: balanced accuracy)")
     ax.set_ylabel("SR (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=6.5, loc="lower right")
     ax.set_title(f"SR against verifier quality (T = {base_t:g})" if base_t is not None else "SR against verifier quality",
                  fontsize=9)
-    if panels == 2:
-        ax2 = axes[0][1]
+    # the paired margin over vote: the tight measure, since all rows share the episodes
+    axp = axes[0][1]
+    axp.axhline(0.0, color="tab:orange", lw=1.2, label="vote")
+    for selector, marker, offset in (("tfv", "s", -0.8), ("mev", "^", 0.8), ("dual", "o", 0.0)):
+        points = sorted((r for r in base if r["selector"] == selector and r["verifier"] == "oracle"
+                         and r["paired"].get("SR_minus_vote")), key=lambda r: r["quality"])
+        if points:
+            d = [r["paired"]["SR_minus_vote"] for r in points]
+            axp.errorbar([100 * r["quality"] + offset for r in points], [x[0] for x in d],
+                         yerr=[[x[0] - x[1] for x in d], [x[2] - x[0] for x in d]], marker=marker, capsize=2, lw=1.2,
+                         label=f"{selector} (controlled)")
+    for r in model:
+        d, x = r["paired"].get("SR_minus_vote"), r["teacher"].get("balanced_accuracy")
+        if d and x is not None:
+            axp.errorbar([x], [d[0]], yerr=[[d[0] - d[1]], [d[2] - d[0]]], marker="*", ms=11, color="black", capsize=2,
+                         ls="none", label=f"model {r['selector']}")
+    axp.set_xlabel("verifier accuracy q (%; model: balanced accuracy)")
+    axp.set_ylabel("SR - vote (points, paired 95% CI)")
+    axp.grid(alpha=0.3)
+    axp.legend(fontsize=6.5, loc="upper left")
+    axp.set_title("margin over vote on the same episodes", fontsize=9)
+    if panels == 3:
+        ax2 = axes[0][2]
         at = {}
         for r in rows:
             if r["candidates"] != "per-action" or r["selector"] == "greedy":
