@@ -94,7 +94,7 @@ def plot_study(result: dict, path: Path) -> Path:
         if recall:
             twin = ax2.twinx()
             twin.plot([r["temperature"] for r in recall], [r["ceiling"]["candidate_recall"] or 0 for r in recall],
-                      ls="--", color="tab:green", label="candidate recall (q=1)")
+                      ls="--", color="tab:gray", label="candidate recall (q=1)")
             twin.set_ylabel("candidate recall at verified steps (%)", fontsize=8)
             twin.legend(fontsize=7, loc="lower right")
         ax2.set_xlabel("candidate temperature")
