@@ -530,6 +530,7 @@ def train(
         log(f"packing: {len(examples):,} records in {len(units):,} rows, "
             f"{sum(len(u) for u in units):,} tokens instead of {sum(len(e) for e in examples):,}")
     mask_kind = mask_kind_for(model)
+    decoder, head = _parts(model)  # for packed rows
     lengths = [len(u) for u in units]
     schedule = _Schedule(lengths, config)
     micro_per_epoch = schedule.per_epoch
@@ -574,7 +575,6 @@ def train(
             for batch in window:
                 chosen = [units[i] for i in batch]
                 if config.packing:
-                    decoder, head = _parts(model)
                     loss_sum, _ = packed_loss_sum(model, collate_packed(chosen, pad_id, mask_kind), decoder, head,
                                                   autocast_context(config.autocast, config.device), config.device)
                 else:
