@@ -27,7 +27,7 @@ CANDIDATE_TEMPERATURE = 0.2
 """Default temperature of the K candidates. The paper states none. Chosen on val_seen
 (R2R and the synthetic world) from 0.2 / 0.4 / 0.7 with the shipped adapters: the
 paper's dual picked the expert's action as often or more at 0.2, and verified about
-half as many decisions as at 0.7, since more steps' K samples agree (README,
+half as many decisions as at 0.7, since more steps' K samples agree (docs/results.md,
 "Candidate temperature"). With verifiers that carry more signal a higher temperature
 may pay; ``dvvln sweep --temperatures`` measures it."""
 

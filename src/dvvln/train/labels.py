@@ -29,7 +29,7 @@ Which wrong options become TFV negatives (``LabelConfig.tfv_negative_pick``):
 ``random`` draws them uniformly (seeded per step); ``adjacent`` takes the options whose
 letters stand next to the expert's (nearest first, the earlier letter on a tie). At
 inference TFV only judges candidates the navigator sampled, and with straight-first
-lettering those are nearly always neighbours: of run 7's verified decisions on the
+lettering those are nearly always neighbours: of the shipped r2r adapter's verified decisions on the
 first 200 R2R val_seen episodes, 82% weighed ``A`` (stop) against ``B`` or ``B``
 against ``C``; a random negative is as likely to be a "go back" view, which samples
 rarely propose.
