@@ -34,7 +34,8 @@ from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
-from dvvln.llm.adapters import apply_normbias, load_causal_lm, mark_normbias_trainable
+from dvvln.llm import normbias
+from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import collate, plan_batches, tokenize_records
 from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
@@ -178,8 +179,8 @@ def packing_main(args, root: Path) -> int:
     records = [r for r in records if (r["episode_id"], r["step"]) in wanted]
     autocast = cpu_has_fast_bf16() if args.autocast == "auto" else args.autocast == "on"
     model, tokenizer = load_causal_lm("embedded", dtype="fp32")
-    apply_normbias(model)
-    mark_normbias_trainable(model)
+    normbias.apply(model)
+    normbias.trainable(model)
     model.train()
     tasks = {t: sum(r["task"] == t for r in records) for t in ("cot", "tfv", "mev")}
     print(f"SmolLM2-135M bias tuning, {torch.get_num_threads()} threads, bf16 autocast {'on' if autocast else 'off'}; "
@@ -226,8 +227,8 @@ def main() -> int:
         print(f"only {len(short_records)} step records from {args.episodes} episodes; raise --episodes", file=sys.stderr)
         return 2
     model, tokenizer = load_causal_lm("embedded", dtype="fp32")
-    apply_normbias(model)
-    trainable = mark_normbias_trainable(model)
+    normbias.apply(model)
+    trainable = normbias.trainable(model)
     model.train()
     print(f"SmolLM2-135M bias tuning, {trainable:,} trainable parameters, {torch.get_num_threads()} threads, "
           f"{args.examples} examples per configuration")

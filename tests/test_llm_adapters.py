@@ -7,16 +7,10 @@ import json
 import pytest
 import torch
 
-from dvvln.llm.adapters import (
-    ModelLoadError,
-    apply_normbias,
-    load_causal_lm,
-    mark_normbias_trainable,
-    normbias_parameter_names,
-    read_adapter_config,
-    save_lora_adapter,
-    save_normbias_adapter,
-)
+from dvvln.llm import lora, normbias
+from dvvln.llm.adapters import read_adapter_config
+from dvvln.llm.hub import ModelLoadError
+from dvvln.llm.loading import load_causal_lm
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama, randomize_normbias
 
@@ -52,7 +46,7 @@ def test_refuses_pickle_checkpoints(tmp_path, tiny_dir):
 def test_apply_normbias_keeps_outputs_and_counts(tiny_dir):
     model, tokenizer = load_causal_lm(tiny_dir)
     before = logits_of(model, tokenizer)
-    added = apply_normbias(model)
+    added = normbias.apply(model)
     config = model.config
     assert config.attention_bias and config.mlp_bias
     hidden, layers = config.hidden_size, config.num_hidden_layers
@@ -60,17 +54,17 @@ def test_apply_normbias_keeps_outputs_and_counts(tiny_dir):
     per_layer = hidden + 2 * kv + hidden + 2 * config.intermediate_size + hidden
     assert added == layers * per_layer
     assert torch.allclose(logits_of(model, tokenizer), before)
-    trainable = mark_normbias_trainable(model)
+    trainable = normbias.trainable(model)
     norms = (2 * layers + 1) * hidden
     assert trainable == added + norms
-    assert all(p.requires_grad == (n in set(normbias_parameter_names(model))) for n, p in model.named_parameters())
+    assert all(p.requires_grad == (n in set(normbias.parameter_names(model))) for n, p in model.named_parameters())
 
 
 def test_normbias_round_trip_identical_logits(tmp_path, tiny_dir):
     model, tokenizer = load_causal_lm(tiny_dir)
     randomize_normbias(model, seed=0)
     expected = logits_of(model, tokenizer)
-    out = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir), extra={"steps": 3})
+    out = normbias.save(model, tmp_path / "adapter", base_model=str(tiny_dir), extra={"steps": 3})
     config = read_adapter_config(out)
     assert config["method"] == "normbias" and config["steps"] == 3
     loaded, tok = load_causal_lm(None, adapter=out)  # base model taken from the adapter
@@ -113,7 +107,7 @@ def test_lora_round_trip(tmp_path, tiny_dir):
                 param.copy_(torch.randn(param.shape, generator=generator) * 0.2)
     peft_model.eval()
     expected = logits_of(peft_model, tokenizer)
-    out = save_lora_adapter(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
+    out = lora.save(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
     assert read_adapter_config(out)["method"] == "lora"
     merged, tok = load_causal_lm(None, adapter=out)
     assert torch.allclose(logits_of(merged, tok), expected, atol=1e-5)
@@ -123,12 +117,12 @@ def test_lora_round_trip(tmp_path, tiny_dir):
 def _perturbed_normbias_adapter(tiny_dir, out):
     model, tokenizer = load_causal_lm(tiny_dir)
     randomize_normbias(model, seed=3)
-    return model, tokenizer, save_normbias_adapter(model, out, base_model=str(tiny_dir))
+    return model, tokenizer, normbias.save(model, out, base_model=str(tiny_dir))
 
 
 def test_merged_export_is_a_plain_checkpoint_with_the_same_outputs(tmp_path, tiny_dir):
     """What vLLM and other engines load: one safetensors checkpoint, same logits."""
-    from dvvln.llm.adapters import export_merged_model, merged_model_key
+    from dvvln.llm.loading import export_merged_model, merged_model_key
 
     model, tokenizer, adapter = _perturbed_normbias_adapter(tiny_dir, tmp_path / "adapter")
     merged = export_merged_model(None, adapter, tmp_path / "merged")
@@ -149,7 +143,7 @@ def test_merged_export_is_a_plain_checkpoint_with_the_same_outputs(tmp_path, tin
 def test_merged_export_of_lora(tmp_path, tiny_dir):
     from peft import LoraConfig, get_peft_model
 
-    from dvvln.llm.adapters import export_merged_model
+    from dvvln.llm.loading import export_merged_model
 
     model, tokenizer = load_causal_lm(tiny_dir)
     peft_model = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"]))
@@ -159,7 +153,7 @@ def test_merged_export_of_lora(tmp_path, tiny_dir):
                 param.fill_(0.05)
     peft_model.eval()
     expected = logits_of(peft_model, tokenizer)
-    adapter = save_lora_adapter(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
+    adapter = lora.save(peft_model, tmp_path / "lora", base_model=str(tiny_dir))
     merged = export_merged_model(None, adapter, tmp_path / "merged")
     plain, tok = load_causal_lm(merged)
     assert torch.allclose(logits_of(plain, tok), expected, atol=1e-5)

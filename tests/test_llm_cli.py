@@ -10,7 +10,8 @@ import typer
 from typer.testing import CliRunner
 
 from dvvln.cli import model as model_cli
-from dvvln.llm.adapters import apply_normbias, load_causal_lm, save_normbias_adapter
+from dvvln.llm import normbias
+from dvvln.llm.loading import load_causal_lm
 from dvvln.llm.tiny import build_tiny_llama
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -42,8 +43,8 @@ def test_help_texts(app):
 
 def test_info_with_normbias_adapter(tmp_path, app, tiny_dir):
     model, _ = load_causal_lm(tiny_dir)
-    apply_normbias(model)
-    adapter = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir))
+    normbias.apply(model)
+    adapter = normbias.save(model, tmp_path / "adapter", base_model=str(tiny_dir))
     result = run(app, "model", "info", "--adapter", str(adapter), "--dtype", "fp32", "--device", "cpu", "--json")
     assert result.exit_code == 0, result.output
     data = json.loads(result.output)

@@ -94,7 +94,7 @@ def test_clip_scores_match_model_forward(tmp_path, clip_dir):
 
 
 def test_missing_or_pickled_models_are_refused(tmp_path):
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
 
     with pytest.raises(ModelLoadError, match="not a directory"):
         BlipCaptioner(tmp_path / "nope")

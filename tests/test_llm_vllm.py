@@ -80,14 +80,15 @@ def test_score_matches_the_hf_backend(engine, tiny_dir):
 
 def test_a_dvvln_adapter_is_merged_for_vllm(tmp_path, tiny_dir):
     """A normBias adapter reaches vLLM merged: its scores follow the adapter."""
-    from dvvln.llm.adapters import load_causal_lm, save_normbias_adapter
+    from dvvln.llm import normbias
+    from dvvln.llm.loading import load_causal_lm
     from dvvln.llm.hf import HFBackend
     from dvvln.llm.tiny import randomize_normbias
     from dvvln.llm.vllm_backend import merged_model_dir
 
     model, _ = load_causal_lm(tiny_dir)
     randomize_normbias(model, seed=0, scale=0.2)
-    adapter = save_normbias_adapter(model, tmp_path / "adapter", base_model=str(tiny_dir))
+    adapter = normbias.save(model, tmp_path / "adapter", base_model=str(tiny_dir))
     merged = merged_model_dir(None, adapter, cache_root=tmp_path / "cache")
     assert merged == merged_model_dir(None, adapter, cache_root=tmp_path / "cache")  # cached
     from dvvln.llm.vllm_backend import VLLMBackend

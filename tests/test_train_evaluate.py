@@ -46,7 +46,7 @@ def test_bias_tuning_teaches_a_tiny_model_the_action_format(tmp_path: Path):
     after = step_accuracy(HFBackend.from_model(result.model, result.tokenizer), records)
     assert after["parsed"] == 1.0 and after["accuracy"] == 1.0
     assert after["chance"] == sum(1 / r["n_options"] for r in records) / len(records)
-    from dvvln.llm.adapters import load_causal_lm
+    from dvvln.llm.loading import load_causal_lm
 
     base, tokenizer = load_causal_lm(str(model_dir))
     before = step_accuracy(HFBackend.from_model(base, tokenizer), records)

@@ -298,7 +298,7 @@ def test_labels_on_real_r2r_train_slice(real_data, spacy_extractor):
 def test_llm_extractor_runs_through_a_real_backend_and_falls_back(tmp_path, spacy_extractor):
     import torch
 
-    from dvvln.llm.adapters import load_causal_lm
+    from dvvln.llm.loading import load_causal_lm
     from dvvln.llm.hf import HFBackend
     from dvvln.llm.tiny import build_tiny_llama
     from dvvln.train.entities import LLMEntityExtractor

@@ -40,11 +40,12 @@ def _loss_and_grads(model, fn):
 
 
 def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
-    from dvvln.llm.adapters import apply_normbias, load_causal_lm, mark_normbias_trainable
+    from dvvln.llm import normbias
+    from dvvln.llm.loading import load_causal_lm
 
     model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
-    apply_normbias(model)
-    mark_normbias_trainable(model)
+    normbias.apply(model)
+    normbias.trainable(model)
     torch.manual_seed(0)
     with torch.no_grad():  # non-zero biases, so the bias gradients are not trivially alike
         for name, parameter in model.named_parameters():

@@ -11,7 +11,8 @@ import torch
 from safetensors.torch import load_file
 
 from dvvln.agent import prompts
-from dvvln.llm.adapters import load_causal_lm, normbias_parameter_names
+from dvvln.llm import normbias
+from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import collate, read_records, tokenize_records
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import (
@@ -74,7 +75,7 @@ def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
     config = _config(tiny_model, train_file, tmp_path / "run", autocast="none")
     initial, _, count = prepare_model(config)
     before = {k: v.clone() for k, v in initial.state_dict().items()}
-    declared = set(normbias_parameter_names(initial))
+    declared = set(normbias.parameter_names(initial))
     assert count == sum(initial.get_parameter(n).numel() for n in declared)
     assert all(n.endswith("bias") or "norm" in n for n in declared)
     assert all(float(initial.get_parameter(n).detach().abs().max()) == 0.0 for n in declared if n.endswith("bias"))

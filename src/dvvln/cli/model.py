@@ -38,7 +38,7 @@ def _fail(error: Exception) -> None:
 
 
 def _backend(model, adapter, dtype, device, threads, autocast="auto"):
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.hf import HFBackend
 
     if model is None and adapter is None:
@@ -57,7 +57,8 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Show what is loaded and from where: source, cache, parameters, dtype, adapter."""
-    from dvvln.llm.adapters import is_embedded_name, normbias_parameter_names
+    from dvvln.llm import normbias
+    from dvvln.llm.hub import is_embedded_name
     from dvvln.llm.embedded import embedded_cache_dir, embedded_gguf_path, read_cache_record
 
     backend = _backend(model, adapter, dtype, device, None)
@@ -72,7 +73,7 @@ def info(
         if record:
             data["cache_built_with_transformers"] = record.get("transformers")
     if adapter is not None:
-        names = set(normbias_parameter_names(backend.model))
+        names = set(normbias.parameter_names(backend.model))
         params = dict(backend.model.named_parameters())
         if data.get("adapter_method") == "normbias":
             data["trainable_bias_norm_parameters"] = int(sum(params[n].numel() for n in names if n in params))
@@ -150,7 +151,7 @@ def score(
 
 def build_cache(force: bool = typer.Option(False, "--force", help="Rebuild even if the cache is current.")) -> None:
     """Convert the embedded GGUF to a cached safetensors copy (done on first use anyway)."""
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.embedded import build_embedded_cache
 
     try:
@@ -168,7 +169,8 @@ def merge(
     """Merge an adapter into its base model as one plain checkpoint, for engines that
     load only whole models (`vllm serve OUT`, SGLang, llama.cpp's converter)."""
     from dvvln.eval.setup import resolve_adapter
-    from dvvln.llm.adapters import ModelLoadError, export_merged_model
+    from dvvln.llm.hub import ModelLoadError
+    from dvvln.llm.loading import export_merged_model
 
     try:
         path = export_merged_model(model, resolve_adapter(adapter), out)
@@ -189,7 +191,7 @@ def caption(
     device: str = DeviceOpt,
 ) -> None:
     """Caption panorama views into the NavCoT 36-view caption layout."""
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.vision import BlipCaptioner, caption_panoramas
 
     try:

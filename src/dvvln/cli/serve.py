@@ -32,7 +32,7 @@ def serve(
     verbose: bool = typer.Option(False, "--verbose", help="Log every request."),
 ) -> None:
     """Serve /v1/completions and /v1/models (OpenAI-compatible) over a local model."""
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.hf import HFBackend
     from dvvln.llm.server import make_server
 

@@ -135,7 +135,7 @@ def train(
     """Parameter-efficient training on CoT records: loss on target tokens only, AdamW with
     warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
     from dvvln.env.errors import DataFormatError
-    from dvvln.llm.adapters import ModelLoadError
+    from dvvln.llm.hub import ModelLoadError
     from dvvln.train.trainer import TrainConfig, command_line, train as run_train, train_both
 
     try:

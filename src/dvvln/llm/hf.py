@@ -25,13 +25,9 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-from dvvln.llm.adapters import (
-    count_parameters,
-    load_causal_lm,
-    prepare_tokenizer,
-    read_adapter_config,
-    resolve_device,
-)
+from dvvln.llm.adapters import read_adapter_config
+from dvvln.llm.hub import count_parameters, prepare_tokenizer, resolve_device
+from dvvln.llm.loading import load_causal_lm
 from dvvln.llm.base import TokenUsage
 from dvvln.llm.kv_cache import DEFAULT_HEADROOM, GrowingLayer, growing_cache, use_gqa_attention
 from dvvln.llm.prefix_cache import PrefixStore

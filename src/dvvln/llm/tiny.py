@@ -112,10 +112,10 @@ def randomize_normbias(model, seed: int = 0, scale: float = 0.1) -> None:
     """Give a model's normbias parameters (adding zero biases first if needed) seeded
     random offsets, so an adapter saved from it changes the outputs: tests use it to
     check that adapters survive saving, loading and merging."""
-    from dvvln.llm.adapters import apply_normbias, normbias_parameter_names
+    from dvvln.llm import normbias
 
-    apply_normbias(model)
-    names = set(normbias_parameter_names(model))
+    normbias.apply(model)
+    names = set(normbias.parameter_names(model))
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, param in model.named_parameters():

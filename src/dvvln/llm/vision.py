@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from dvvln.llm.adapters import ModelLoadError, offline_hub, resolve_device, resolve_dtype
+from dvvln.llm.hub import ModelLoadError, offline_hub, resolve_device, resolve_dtype
 
 VIEWS_PER_PANORAMA = 36
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")

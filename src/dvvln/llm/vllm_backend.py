@@ -34,7 +34,8 @@ def merged_model_dir(model: str | Path | None, adapter: str | Path | None,
                      cache_root: Optional[Path] = None) -> Path:
     """A safetensors directory vLLM can load: the base itself without an adapter, else
     the base with the adapter merged in (built once, keyed by the adapter's bytes)."""
-    from dvvln.llm.adapters import export_merged_model, is_embedded_name, merged_model_key
+    from dvvln.llm.hub import is_embedded_name
+    from dvvln.llm.loading import export_merged_model, merged_model_key
     from dvvln.llm.embedded import cache_root as dvvln_cache_root
     from dvvln.llm.embedded import embedded_model_path
 

@@ -34,18 +34,10 @@ import torch
 import torch.nn.functional as F
 
 from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE, tfv_prompt_style
-from dvvln.llm.adapters import (
-    LORA_WEIGHTS,
-    apply_normbias,
-    atomic_directory,
-    is_embedded_name,
-    load_causal_lm,
-    load_normbias_weights,
-    mark_normbias_trainable,
-    read_adapter_config,
-    save_lora_adapter,
-    save_normbias_adapter,
-)
+from dvvln.llm import lora, normbias
+from dvvln.llm.adapters import read_adapter_config
+from dvvln.llm.hub import atomic_directory, is_embedded_name
+from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import (
     IGNORE_INDEX,
     Example,
@@ -58,7 +50,6 @@ from dvvln.train.data import (
 )
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
 
-LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 STATE_FILE = "trainer_state.pt"
 CHECKPOINTS = "checkpoints"
 FINAL_ADAPTER = "adapter"
@@ -193,25 +184,18 @@ def prepare_model(config: TrainConfig):
     model_path = config.model
     if config.method == "normbias":
         model, tokenizer = load_causal_lm(model_path, adapter=config.init, dtype="fp32", device=config.device)
-        apply_normbias(model)
-        count = mark_normbias_trainable(model)
+        normbias.apply(model)
+        count = normbias.trainable(model)
     else:
-        from peft import LoraConfig, get_peft_model, set_peft_model_state_dict
-        from safetensors.torch import load_file
-
         model, tokenizer = load_causal_lm(model_path, adapter=None, dtype="fp32", device=config.device)
         if init_config is not None:
             r, alpha = int(init_config.get("r", config.lora_r)), int(init_config.get("lora_alpha", config.lora_alpha))
         else:
             r, alpha = config.lora_r, config.lora_alpha
-        lora = LoraConfig(
-            r=r, lora_alpha=alpha, lora_dropout=config.lora_dropout,
-            target_modules=list(LORA_TARGETS), bias="none", task_type="CAUSAL_LM",
-        )
-        model = get_peft_model(model, lora)
+        model = lora.apply(model, r=r, alpha=alpha, dropout=config.lora_dropout)
         if init_config is not None:
-            set_peft_model_state_dict(model, load_file(str(Path(config.init) / LORA_WEIGHTS)))
-        count = sum(p.numel() for p in model.parameters() if p.requires_grad)
+            lora.load_weights(model, config.init)
+        count = lora.trainable(model)
     model.train()
     return model, tokenizer, count
 
@@ -315,10 +299,9 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
         meta.update(extra)
     base = _base_model_ref(config)
     if config.method == "normbias":
-        return save_normbias_adapter(model, out_dir, base, extra=meta)
-    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    meta["trainable_parameters"] = trainable
-    path = save_lora_adapter(model, out_dir, base, extra=meta)
+        return normbias.save(model, out_dir, base, extra=meta)
+    meta["trainable_parameters"] = lora.trainable(model)
+    path = lora.save(model, out_dir, base, extra=meta)
     # Our metadata also lives in its own file, so PEFT tools that rewrite
     # adapter_config.json do not lose it.
     (path / "dvvln_adapter.json").write_text(json.dumps({"base_model": base, "method": "lora", **meta}, indent=2) + "\n")
@@ -327,12 +310,9 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
 
 def _load_adapter_weights(model, adapter_dir: Path, method: str) -> None:
     if method == "normbias":
-        load_normbias_weights(model, adapter_dir)
+        normbias.load_weights(model, adapter_dir)
     else:
-        from peft import set_peft_model_state_dict
-        from safetensors.torch import load_file
-
-        set_peft_model_state_dict(model, load_file(str(adapter_dir / LORA_WEIGHTS)))
+        lora.load_weights(model, adapter_dir)
 
 
 def checkpoint_dirs(out: Path) -> list[Path]:

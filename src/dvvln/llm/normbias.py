@@ -1,0 +1,162 @@
+"""normBias: LLaMA2-Accessory style bias tuning, one of the two adapter methods.
+
+Zero-initialised biases on the attention q/k/v/o and MLP gate/up/down projections plus
+the norm weights are trained; ``adapter.safetensors`` holds exactly those tensors, named
+like the model's state-dict keys (``model.layers.0.self_attn.q_proj.bias`` ...). The
+module has the shape of every method here: :func:`apply`, :func:`trainable`,
+:func:`save`, :func:`load`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+from torch import nn
+
+from dvvln.llm.hub import ADAPTER_CONFIG, ModelLoadError, atomic_directory
+
+WEIGHTS = "adapter.safetensors"
+ATTENTION_PROJECTIONS = ("q_proj", "k_proj", "v_proj", "o_proj")
+MLP_PROJECTIONS = ("gate_proj", "up_proj", "down_proj")
+
+
+def _projection(name: str) -> Optional[str]:
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf in ATTENTION_PROJECTIONS:
+        return "attention"
+    if leaf in MLP_PROJECTIONS:
+        return "mlp"
+    return None
+
+
+def apply(model: nn.Module) -> int:
+    """Give every attention q/k/v/o and MLP projection a zero bias (where it has
+    none) and set ``config.attention_bias = config.mlp_bias = True`` so the layout
+    survives save/load. The output is unchanged. Returns the number of bias
+    parameters added."""
+    added = 0
+    found = 0
+    for name, module in model.named_modules():
+        if not isinstance(module, nn.Linear) or _projection(name) is None:
+            continue
+        found += 1
+        if module.bias is None:
+            weight = module.weight
+            module.bias = nn.Parameter(
+                torch.zeros(module.out_features, dtype=weight.dtype, device=weight.device)
+            )
+            added += module.out_features
+    if found == 0:
+        raise ModelLoadError(
+            f"{type(model).__name__}: no q/k/v/o or gate/up/down projections found; "
+            "normbias tuning supports Llama-style attention and MLP blocks"
+        )
+    config = getattr(model, "config", None)
+    if config is not None:
+        config.attention_bias = True
+        config.mlp_bias = True
+    return added
+
+
+def parameter_names(model: nn.Module) -> list[str]:
+    """State-dict names of the parameters that normbias tuning trains: projection
+    biases and normalisation weights/biases."""
+    names: list[str] = []
+    for module_name, module in model.named_modules():
+        prefix = f"{module_name}." if module_name else ""
+        if isinstance(module, nn.Linear) and _projection(module_name) is not None:
+            if module.bias is not None:
+                names.append(prefix + "bias")
+        elif "norm" in type(module).__name__.lower():
+            for param_name, _ in module.named_parameters(recurse=False):
+                names.append(prefix + param_name)
+    return names
+
+
+def trainable(model: nn.Module) -> int:
+    """Freeze everything except the normbias parameters; returns how many scalars
+    are trainable."""
+    wanted = set(parameter_names(model))
+    count = 0
+    for name, param in model.named_parameters():
+        param.requires_grad_(name in wanted)
+        if name in wanted:
+            count += param.numel()
+    return count
+
+
+def save(
+    model: nn.Module,
+    out_dir: str | Path,
+    base_model: str,
+    extra: Optional[dict[str, Any]] = None,
+) -> Path:
+    """Write the normbias tensors and ``adapter_config.json`` atomically.
+
+    ``base_model`` is what :func:`load_causal_lm` loads when no model is given:
+    a path, or "embedded" for the packaged SmolLM2."""
+    from safetensors.torch import save_file
+
+    names = parameter_names(model)
+    state = model.state_dict()
+    tensors = {name: state[name].detach().to("cpu", torch.float32).contiguous() for name in names}
+    config = {
+        "method": "normbias",
+        "base_model": str(base_model),
+        "attention_bias": True,
+        "mlp_bias": True,
+        "tensors": len(tensors),
+        "trainable_parameters": int(sum(t.numel() for t in tensors.values())),
+    }
+    if extra:
+        config.update(extra)
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as scratch:
+        save_file(tensors, str(scratch / WEIGHTS), metadata={"format": "pt"})
+        (scratch / ADAPTER_CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    return out_dir
+
+
+def load_weights(model: nn.Module, adapter_dir: str | Path) -> int:
+    """Overwrite biases/norm weights from ``adapter.safetensors``; every tensor must
+    name an existing parameter of the same shape. Returns the scalar count loaded."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(adapter_dir) / WEIGHTS
+    if not path.is_file():
+        raise ModelLoadError(f"adapter {adapter_dir}: missing {WEIGHTS}")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as error:
+        raise ModelLoadError(f"{path}: unreadable safetensors file ({error})") from error
+    params = dict(model.named_parameters())
+    count = 0
+    with torch.no_grad():
+        for name, tensor in tensors.items():
+            if name not in params:
+                raise ModelLoadError(
+                    f"{path}: tensor {name!r} does not name a parameter of "
+                    f"{type(model).__name__} (is the adapter for another base model?)"
+                )
+            target = params[name]
+            if tuple(target.shape) != tuple(tensor.shape):
+                raise ModelLoadError(
+                    f"{path}: tensor {name!r} has shape {tuple(tensor.shape)}, the model "
+                    f"expects {tuple(target.shape)}"
+                )
+            target.copy_(tensor.to(target.dtype))
+            count += tensor.numel()
+    return count
+
+
+
+
+def load(model: nn.Module, adapter_dir: str | Path) -> nn.Module:
+    """Apply the bias layout and read the adapter's tensors into ``model``."""
+    apply(model)
+    load_weights(model, adapter_dir)
+    return model
