@@ -20,7 +20,8 @@ import time
 
 import torch
 
-from dvvln.llm.hf import HFBackend, cpu_has_fast_bf16
+from dvvln.llm.hf import HFBackend
+from dvvln.llm.numerics import cpu_has_fast_bf16
 
 ROOMS = ["kitchen", "hallway", "bedroom", "bathroom", "living room", "staircase", "office",
          "dining room", "laundry room", "balcony"]

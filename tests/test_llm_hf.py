@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from dvvln.llm.base import LLMBackend
-from dvvln.llm.hf import HFBackend, common_prefix_length
+from dvvln.llm.hf import HFBackend
+from dvvln.llm.util import common_prefix_length
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -163,7 +164,7 @@ def test_from_model_and_bf16_autocast(backend, tiny_dir):
     exact = backend.score(PROMPTS[:1], [" the stairs"])[0]
     assert approx == pytest.approx(exact, rel=0.1, abs=0.5)
     # the arithmetic each backend's results come from, as runs record it
-    from dvvln.llm.hf import cpu_has_fast_bf16, cpu_kernel_family
+    from dvvln.llm.numerics import cpu_has_fast_bf16, cpu_kernel_family
 
     family = cpu_kernel_family()
     assert family.startswith("cpu-") and family.endswith("-bf16") == cpu_has_fast_bf16()
@@ -225,7 +226,7 @@ SHARED_PROMPTS = [SHARED_HEAD + tail for tail in (" B. Answer:", " A. Is it? Ans
 
 
 def test_shared_prefix_lengths():
-    from dvvln.llm.hf import shared_prefix_lengths
+    from dvvln.llm.prefill import shared_prefix_lengths
 
     rows = [[1, 2, 3, 4, 5], [1, 2, 3, 9], [7, 8], [1, 2, 3, 4, 5, 6], [7, 8, 9]]
     assert shared_prefix_lengths(rows, min_shared=2) == [4, 3, 0, 5, 2]
@@ -263,7 +264,7 @@ def test_shared_prefix_prefill_gives_the_same_texts_and_probabilities(tiny_dir):
 def test_nucleus_from_the_top_k_equals_the_full_sort(backend, monkeypatch):
     """Top-p sampling looks at the top NUCLEUS_TOP_K first; when they hold less than
     top_p it falls back to sorting the vocabulary: both give the same samples."""
-    import dvvln.llm.hf as hf
+    import dvvln.llm.decoding as hf
 
     kwargs = dict(n=4, temperature=1.5, top_p=0.9, max_new_tokens=6, seed=3)
     wide = backend.generate(PROMPTS, **kwargs)

@@ -7,8 +7,9 @@ import pytest
 import torch
 from transformers.cache_utils import DynamicLayer
 
-import dvvln.llm.hf as hf_module
-from dvvln.llm.hf import HFBackend, _new_cache
+import dvvln.llm.prefill as hf_module
+from dvvln.llm.hf import HFBackend
+from dvvln.llm.prefill import new_cache as _new_cache
 from dvvln.llm.kv_cache import GrowingLayer
 from dvvln.llm.tiny import build_tiny_llama
 
