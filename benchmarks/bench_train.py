@@ -39,9 +39,9 @@ from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import collate, plan_batches, tokenize_records
 from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
+from dvvln.train.loss import autocast_context, model_parts as _parts, target_loss_sum
 from dvvln.train.matching import LexicalMatcher
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
-from dvvln.train.trainer import _parts, autocast_context, target_loss_sum
 
 
 def build_records(root: Path, episodes: int, in_context_example: bool, **label_options) -> list[dict]:
@@ -170,7 +170,7 @@ def packing_main(args, root: Path) -> int:
     """The current loop against the packed one on the same real R2R steps' records: per
     step its CoT record, its TFV records (True, and --tfv-negatives False ones) and its
     MEV record, the shape of a verifier-led training mix."""
-    from dvvln.llm.hf import cpu_has_fast_bf16
+    from dvvln.llm.numerics import cpu_has_fast_bf16
 
     records = build_records(root, args.episodes, in_context_example=False, verifier=True,
                             tfv_negatives=args.tfv_negatives)

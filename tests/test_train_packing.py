@@ -7,8 +7,8 @@ import torch
 
 from dvvln.agent import prompts
 from dvvln.train.data import collate, tokenize_records
+from dvvln.train.loss import autocast_context, model_parts as _parts, target_loss_sum
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
-from dvvln.train.trainer import _parts, autocast_context, target_loss_sum
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -93,7 +93,8 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path):
 
     from safetensors.torch import load_file
 
-    from dvvln.train.trainer import TrainConfig, train
+    from dvvln.train.config import TrainConfig
+    from dvvln.train.trainer import train
 
     records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
     path = tmp_path / "train.jsonl"

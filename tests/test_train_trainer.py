@@ -13,16 +13,12 @@ from safetensors.torch import load_file
 from dvvln.agent import prompts
 from dvvln.llm import normbias
 from dvvln.llm.loading import load_causal_lm
+from dvvln.train.config import TrainConfig
 from dvvln.train.data import collate, read_records, tokenize_records
 from dvvln.train.labels import write_jsonl
-from dvvln.train.trainer import (
-    TrainConfig,
-    lr_lambda,
-    make_optimizer,
-    prepare_model,
-    target_loss_sum,
-    train,
-)
+from dvvln.train.loss import target_loss_sum
+from dvvln.train.optim import lr_lambda, make_optimizer
+from dvvln.train.trainer import prepare_model, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -236,7 +232,7 @@ def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
 def test_a_memory_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tiny_model, train_file, tmp_path):
     """Over the limit, training stops right after a checkpoint (so nothing is lost);
     resuming without the limit ends with the uninterrupted run's weights."""
-    from dvvln.train.trainer import resident_gb
+    from dvvln.train.checkpoint import resident_gb
 
     assert resident_gb() > 0.01
     settings = dict(steps=6, batch_tokens=700, save_every=2)

@@ -1,0 +1,93 @@
+"""The typed training configuration: every setting a run depends on, its validation,
+and the resume key (the settings a resumed run must share with the one it continues).
+
+A run is ``train(TrainConfig(...))`` (train.trainer); the config is written beside the
+checkpoints (``train_config.json``) and its resume key into every checkpoint and adapter.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; saved beside checkpoints so resume can check it."""
+
+    train: str
+    out: str
+    val: Optional[str] = None
+    model: str = "embedded"
+    method: str = "normbias"
+    stage: str = "finetune"
+    tasks: tuple[str, ...] = ()
+    init: Optional[str] = None
+    steps: Optional[int] = None
+    epochs: Optional[float] = None
+    lr: float = 1e-3
+    weight_decay: float = 0.02
+    decay_1d: bool = False
+    warmup: float = 0.05
+    min_lr_ratio: float = 0.0
+    batching: str = "bucket"
+    batch_tokens: int = 3072
+    batch_size: int = 8
+    max_batch_size: int = 64
+    grad_accum: int = 1
+    max_length: int = 1024
+    max_grad_norm: float = 1.0
+    autocast: str = "bf16"
+    seed: int = 0
+    save_every: int = 200
+    keep_checkpoints: int = 2
+    eval_every: int = 200
+    val_limit: int = 256
+    limit: Optional[int] = None
+    lora_r: int = 8
+    lora_alpha: int = 16
+    lora_dropout: float = 0.0
+    device: str = "cpu"
+    threads: Optional[int] = None
+    resume: bool = False
+    #: stop at the first checkpoint after the process holds more than this (GB); a
+    #: later --resume continues bit for bit (not part of the resume key)
+    max_resident_gb: Optional[float] = None
+    #: shared-prefix packing (train.packing): the records of a step that share the
+    #: navigation prompt train as one row; same loss, the prompt computed once
+    packing: bool = False
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        if self.method not in ("normbias", "lora"):
+            raise ValueError(f"unknown method {self.method!r}: expected normbias or lora")
+        if self.autocast not in ("bf16", "none"):
+            raise ValueError(f"unknown autocast {self.autocast!r}: expected bf16 or none")
+        if self.steps is None and self.epochs is None:
+            self.epochs = 1.0
+        if self.steps is not None and self.steps <= 0:
+            raise ValueError("steps must be positive")
+        if self.epochs is not None and self.epochs <= 0:
+            raise ValueError("epochs must be positive")
+        if self.grad_accum < 1:
+            raise ValueError("grad_accum must be >= 1")
+        if self.max_resident_gb is not None and self.max_resident_gb <= 0:
+            raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
+        self.tasks = tuple(self.tasks)
+
+    def resume_key(self) -> dict:
+        """Settings that must match for a resumed run to equal an uninterrupted one."""
+        keys = (
+            "model", "method", "stage", "tasks", "init", "steps", "epochs", "lr", "weight_decay",
+            "decay_1d", "warmup", "min_lr_ratio", "batching", "batch_tokens", "batch_size",
+            "max_batch_size", "grad_accum", "max_length", "max_grad_norm", "autocast", "seed",
+            "limit", "lora_r", "lora_alpha", "lora_dropout", "packing",
+        )
+        data = asdict(self)
+        return {k: (list(data[k]) if isinstance(data[k], tuple) else data[k]) for k in keys}
+
+
+def command_line() -> str:
+    """The command that started this process, as recorded in ``TrainConfig.command``."""
+    return " ".join(["dvvln", *sys.argv[1:]]) if sys.argv else "dvvln"
