@@ -16,7 +16,7 @@ from dvvln.env.graph import GraphStore, heading_elevation_between, wrap_angle
 from dvvln.world import WorldConfig, build_world
 from dvvln.world.episodes import FACING_HALF, FACING_RANGE
 from dvvln.world.pathfacts import PASS_RANGE, STOP_RANGE
-from dvvln.world.perception import HFOV, IMAGE_H, IMAGE_W, VFOV
+from dvvln.world.visibility import HFOV, IMAGE_H, IMAGE_W, VFOV
 
 SEED = 11
 HEX32 = re.compile(r"^[0-9a-f]{32}$")
@@ -90,10 +90,13 @@ def test_manifest_counts_match_files(world):
 
 def test_connectivity_schema_and_ids(world):
     all_ids = set()
-    for scan in _scans(world):
+    scans = _scans(world)
+    assert len(scans) == 3
+    for scan in scans:
         assert SCAN11.match(scan)
         records = _json(world / "matterport" / "connectivity" / f"{scan}_connectivity.json")
         n = len(records)
+        assert n > 0
         for r in records:
             assert set(r) == {"image_id", "pose", "included", "visible", "unobstructed", "height"}
             assert HEX32.match(r["image_id"]) and r["image_id"] not in all_ids
@@ -110,8 +113,11 @@ def test_connectivity_schema_and_ids(world):
 
 def test_graph_symmetric_connected_and_matterport_like(world):
     store = GraphStore(world / "matterport" / "connectivity")
-    for scan in _scans(world):
+    scans = _scans(world)
+    assert len(scans) == 3
+    for scan in scans:
         records = _json(world / "matterport" / "connectivity" / f"{scan}_connectivity.json")
+        assert records
         unob = np.array([r["unobstructed"] for r in records])
         vis = np.array([r["visible"] for r in records])
         assert (unob == unob.T).all() and (vis == vis.T).all()
@@ -134,6 +140,7 @@ def test_graph_symmetric_connected_and_matterport_like(world):
         assert 0.3 < min(lengths) and max(lengths) < 7.5
         # camera z = floor height + ~1.5 m
         scene = _scene(world, scan)
+        assert any(info["included"] and info["kind"] != "stairs" for info in scene["viewpoints"].values())
         for vp, info in scene["viewpoints"].items():
             if info["included"] and info["kind"] != "stairs":
                 z = graph.position(vp)[2]
@@ -211,13 +218,17 @@ def test_rxr_schema_and_language_filter(world):
 
 
 def test_navgpt_and_navcot_files(world):
-    for scan in _scans(world):
+    scans = _scans(world)
+    assert len(scans) == 3
+    for scan in scans:
         conn = _json(world / "matterport" / "connectivity" / f"{scan}_connectivity.json")
         included = {r["image_id"] for r in conn if r["included"]}
+        assert included
         obs = _json(world / "NavGPT" / "observations_list" / f"{scan}.json")
         summ = _json(world / "NavGPT" / "observations_list_summarized" / f"{scan}.json")
         objects = _json(world / "NavGPT" / "objects_list" / f"{scan}.json")
         assert set(obs) == set(summ) == set(objects) == included
+        assert any(sector for vp in included for sector in objects[vp])  # the sector checks below run
         for vp in included:
             assert len(obs[vp]) == 8 and len(summ[vp]) == 8 and len(objects[vp]) == 8
             for text in obs[vp]:
@@ -236,12 +247,14 @@ def test_navgpt_and_navcot_files(world):
 
 def test_navigable_consistent_with_poses(world):
     store = GraphStore(world / "matterport" / "connectivity")
-    for scan in _scans(world):
+    scans = _scans(world)
+    assert len(scans) == 3
+    for scan in scans:
         graph = store.get(scan)
         nav = _json(world / "NavGPT" / "navigable" / f"{scan}_navigable.json")
-        assert set(nav) == set(graph.viewpoints)
+        assert nav and set(nav) == set(graph.viewpoints)
         for vp, entry in nav.items():
-            assert set(entry) == set(graph.neighbors(vp))
+            assert entry and set(entry) == set(graph.neighbors(vp))
             for nb, info in entry.items():
                 heading, elevation = heading_elevation_between(graph.position(vp), graph.position(nb))
                 assert info["heading"] == pytest.approx(heading, abs=1e-5)

@@ -20,10 +20,12 @@ from typing import Any, Optional
 import numpy as np
 
 from dvvln.world import episodes as ep
-from dvvln.world.house import House, HouseShape, connectivity_records, generate_house
+from dvvln.world.captioner import NoiseModel
+from dvvln.world.generate import generate_house
+from dvvln.world.house import House, HouseShape, connectivity_records
 from dvvln.world.io import write_json, write_jsonl, write_text
-from dvvln.world.perception import (NoiseModel, SceneView, bbox_and_objects_for_house, captions_for_house,
-                                    navigable_for_house)
+from dvvln.world.observations import bbox_and_objects_for_house, captions_for_house, navigable_for_house
+from dvvln.world.visibility import SceneView
 
 GENERATOR = "dvvln.world"
 GENERATOR_VERSION = "1.0.0"

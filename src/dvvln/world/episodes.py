@@ -19,7 +19,7 @@ from dvvln.world import catalog
 from dvvln.world.house import STAIRWELL, House
 from dvvln.world.language import R2R_STYLES, realize_r2r, realize_reverie, realize_rxr_en, realize_rxr_hi
 from dvvln.world.pathfacts import analyse
-from dvvln.world.perception import BBOX_RANGE, SceneView
+from dvvln.world.visibility import BBOX_RANGE, SceneView
 
 # R2R reference paths have 4-7 viewpoints; these weights follow its mix of 3..6 moves.
 R2R_MOVES = {3: 0.02, 4: 0.36, 5: 0.28, 6: 0.34}

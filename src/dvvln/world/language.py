@@ -11,9 +11,9 @@ import random
 from typing import Optional
 
 from dvvln.world import catalog
+from dvvln.world.captioner import room_word
 from dvvln.world.house import STAIRWELL, House, Obj
 from dvvln.world.pathfacts import Event, PathFacts, object_attribute_phrase
-from dvvln.world.perception import room_word
 
 R2R_STYLES = ("imperative", "terse", "narrative", "casual", "landmark")
 

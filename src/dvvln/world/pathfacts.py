@@ -21,7 +21,7 @@ import numpy as np
 from dvvln.world import catalog
 from dvvln.world.geometry import heading_of, wrap
 from dvvln.world.house import STAIRWELL, House, Obj
-from dvvln.world.perception import SceneView
+from dvvln.world.visibility import SceneView
 
 FORWARD_MAX = math.radians(20.0)  # |dh| at most this: "forward"/"straight"
 TURN_MIN = math.radians(40.0)  # left/right need |dh| in [TURN_MIN, TURN_MAX]
