@@ -31,30 +31,46 @@ import time
 from pathlib import Path
 
 from dvvln.cli.model import parse_autocast
+from dvvln.env.agents import run_agent
 from dvvln.env.nav_env import NavEnv
 from dvvln.eval.experiments import run_one
 from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
 
 
+class ReferencePathFollower:
+    """An env agent (reset/act) that takes the expert's move at every step, stop at the
+    path's end, and keeps the navigator's decision context of every state it passes."""
+
+    name = "reference-path"
+
+    def __init__(self, navigator):
+        self.navigator = navigator
+        self.contexts: list = []
+        self.expert: list[str] = []
+
+    def reset(self, episodes) -> None:
+        self.contexts, self.expert = [], []
+
+    def act(self, env, indices, observations) -> list[str]:
+        letters = []
+        for context, index in zip(self.navigator.contexts(env, indices, observations), indices):
+            path = env.states[index].episode.reference_path
+            moves = env.states[index].moves
+            nxt = path[moves + 1] if moves + 1 < len(path) else None
+            observation = context.observation
+            option = observation.option_for_viewpoint(nxt) or observation.option_for_viewpoint(None)
+            self.contexts.append(context)
+            self.expert.append(option.letter)
+            letters.append(option.letter)
+        return letters
+
+
 def reference_contexts(data, navigator) -> tuple[list, list[str]]:
     """Decision contexts along the reference paths (one per step, stop included) and
     the expert's letter at each."""
-    env = NavEnv(data.episodes, data.graphs, data.observer)
-    contexts, expert = [], []
-    while not env.all_done:
-        actions = {}
-        for i in env.active:
-            state = env.states[i]
-            observation = env.observe(i)
-            contexts.append(navigator.context(state.episode.episode_id, state.moves, state.episode.instruction,
-                                              observation, state.history))
-            path = state.episode.reference_path
-            nxt = path[state.moves + 1] if state.moves + 1 < len(path) else None
-            option = observation.option_for_viewpoint(nxt) or observation.option_for_viewpoint(None)
-            actions[i] = option.letter
-            expert.append(option.letter)
-        env.step(actions)
-    return contexts, expert
+    follower = ReferencePathFollower(navigator)
+    run_agent(NavEnv(data.episodes, data.graphs, data.observer), follower)
+    return follower.contexts, follower.expert
 
 
 def main() -> None:

@@ -1,5 +1,5 @@
 """Greedy step accuracy of an adapter on labelled steps (teacher forced: the expert's
-history), beside chance and the go-forward rule with an oracle stop; with
+history), beside chance and the forward rule (smallest turn) with an oracle stop; with
 ``--verifiers``, also how well its verifiers do on the labelled TFV and MEV records:
 TFV accuracy of p(True) > 0.5 (balanced over the True and False records) and MEV
 exact recovery of the masked entity under the expert's action. Selection only needs

@@ -1,12 +1,12 @@
 import pytest
 
 from dvvln.agent.entities import LexicalEntityExtractor, salient_entities
-from dvvln.agent.navigator import Navigator, NavigatorConfig, forward_fallback
+from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.parser import parse_cot, parse_true_false
 from dvvln.agent.selectors import AdaptiveDualSelector, best_index, make_selector
 from dvvln.agent.verification import Candidate
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import NavGPTCaptions, ObservationBuilder, forward_letter
 from tests.scripted import RuleBackend, cot, log, prompt_kind
 
 LETTERS = ["A", "B", "C", "D"]
@@ -115,7 +115,7 @@ def test_unparsable_samples_fall_back_deterministically(line_world):
     navigator = Navigator(backend, make_selector("dual", K=4))
     contexts = _contexts(line_world, navigator)
     (decision,) = navigator.decide(contexts)
-    assert decision.fallback and decision.letter == forward_fallback(contexts[0].observation) == "B"  # straight ahead
+    assert decision.fallback and decision.letter == forward_letter(contexts[0].observation) == "B"  # straight ahead
     assert navigator.counts["fallback_decisions"] == 1 and navigator.counts["samples_unparsable"] == 4
 
 

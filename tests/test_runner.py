@@ -211,25 +211,25 @@ def test_avoid_revisits_leaves_out_visited_viewpoints_unless_nothing_else_is_lef
 
 def test_forward_rule_traces_recomputes_what_a_run_records(line_world, tmp_path):
     import copy
-    import importlib.util
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "forward_rule_traces.py"
-    spec = importlib.util.spec_from_file_location("forward_rule_traces", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    from dvvln.env.observations import NoCaptions
+    from dvvln.eval.forward_traces import fill_forward
+
     graphs = GraphStore(line_world / "matterport" / "connectivity")
-    observer = ObservationBuilder(module.NoCaptions())
+    observer = ObservationBuilder(NoCaptions())
     # traces older than `targets` (rebuilt from the graph), and a --avoid-revisits run's
     # traces older than `forward` (rebuilt from the options they were offered)
     for avoid, stripped in ((False, ("forward", "targets")), (True, ("forward",))):
         out = tmp_path / f"avoid-{avoid}"
         _runner(line_world, out, selector="vote", avoid_revisits=avoid).run()
-        for record in read_results(out / "results.jsonl").values():
+        records = read_results(out / "results.jsonl")
+        assert len(records) == 6
+        for record in records.values():
+            assert record["steps"]
             bare = copy.deepcopy(record)
             for step in bare["steps"]:
                 for key in stripped:
                     del step[key]
-            filled = module.fill_forward(bare, graphs, observer)
+            filled = fill_forward(bare, graphs, observer)
             assert [(s["forward"], s["targets"]) for s in filled["steps"]] == \
                 [(s["forward"], s["targets"]) for s in record["steps"]]

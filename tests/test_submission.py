@@ -75,4 +75,10 @@ def test_partial_scoring(line_world, tmp_path):
 def test_validate_api(line_world):
     episodes = load_episodes(line_world, "r2r", "val_seen")
     graphs = GraphStore(line_world / "matterport" / "connectivity")
-    validate(GOOD, episodes, graphs)
+    assert validate(GOOD, episodes, graphs) is None  # a valid submission passes
+    some = {"7_0": GOOD["7_0"]}
+    with pytest.raises(SubmissionError, match="5 episode\\(s\\) missing from the submission"):
+        validate(some, episodes, graphs)
+    assert validate(some, episodes, graphs, partial=True) is None
+    with pytest.raises(SubmissionError, match="instr_id 7_0, step 3: move E -> C is not a graph edge"):
+        validate({"7_0": [["A", 0, 0], ["B", 0, 0], ["E", 0, 0], ["C", 0, 0]]}, episodes, graphs, partial=True)

@@ -76,3 +76,16 @@ def test_every_command_has_help(app):
     for command in ("labels", "train"):
         result = runner.invoke(app, [command, "--help"])
         assert result.exit_code == 0 and "--out" in result.output
+
+
+def test_val_accuracy_refuses_labels_without_the_forward_field_before_training(app, tmp_path):
+    runner = CliRunner()
+    old = tmp_path / "old.jsonl"
+    old.write_text(json.dumps({"task": "cot", "prompt": "Output:", "target": " Action: B.", "gt_letter": "B",
+                               "n_options": 2, "episode_id": "1", "step": 0}) + "\n")
+    out = tmp_path / "r"
+    result = runner.invoke(app, ["train", "--train", str(old), "--val", str(old), "--val-accuracy", "5",
+                                 "--model", str(tmp_path / "no-model"), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "'forward' field" in result.output and "dvvln labels" in result.output
+    assert not out.exists()  # refused before any training

@@ -10,21 +10,63 @@ import torch
 from dvvln.agent import prompts
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama
-from dvvln.train.evaluate import forward_rule, mev_option_ranking, parse_action, step_accuracy, tfv_pair_ranking
+from dvvln.train.config import TrainConfig
+from dvvln.train.evaluate import forward_baseline, mev_option_ranking, read_letter, step_accuracy, tfv_pair_ranking
 from dvvln.train.labels import write_jsonl
-from dvvln.train.trainer import TrainConfig, train
+from dvvln.train.trainer import train
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
-def test_parse_action_and_forward_rule():
-    assert parse_action(" Prediction: sofa. View match: C supports the prediction. Action: C.") == "C"
-    assert parse_action(" Action: AB. Action: C.") == "AB"
-    assert parse_action(" Prediction: sofa.") is None
-    record = {"gt_letter": "C", "directions": ["stop", "turn left", "go forward", "go forward"]}
-    assert forward_rule(record) == "C"
-    assert forward_rule({"gt_letter": "A", "directions": ["stop", "go forward"]}) == "A"
-    assert forward_rule({"gt_letter": "B", "directions": ["stop", "turn left", "go back"]}) == "B"
+# outputs of one step with options A-D: what the letter is read from
+OUTPUTS = [
+    (" Prediction: sofa. View match: C supports the prediction. Action: C.", "C"),
+    (" Prediction: sofa. View match: D supports the prediction.", "D"),  # only View match
+    ("prediction: sofa view match: b action: (b)", "B"),
+    (" Prediction: hall. View match: B supports. Action: stop.", "A"),
+    (" Action: AB. Action: C.", None),  # AB is no option here and only the first Action counts
+    (" Prediction: sofa.", None),  # unparsable
+    ("", None),
+]
+
+
+def test_metric_reads_the_letter_the_navigator_reads(line_world):
+    """The step-accuracy metric and the navigator parse a sample with one parser."""
+    from dvvln.agent.navigator import Navigator
+    from dvvln.agent.selectors import make_selector
+    from dvvln.env.graph import GraphStore
+    from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+    from tests.scripted import RuleBackend
+
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    observation = ObservationBuilder(NavGPTCaptions(line_world)).observe(graph, "B", 0.0)
+    assert observation.letters == ["A", "B", "C", "D"]
+    record = {"task": "cot", "gt_letter": "B", "n_options": len(observation.options)}
+    navigator = Navigator(RuleBackend(nav=lambda p: pytest.fail("nothing is generated")), make_selector("greedy"))
+    for text, expected in OUTPUTS:
+        candidates = navigator.candidates(navigator.context("ep", 0, "Walk.", observation, []), [text])
+        navigator_letter = candidates[0].letter if candidates else None
+        assert read_letter(record, text) == navigator_letter == expected, text
+    # without n_options the letters come from the prompt's observation
+    prompted = {"prompt": "Input: Instruction: Walk. Observation: [A. stop, B. go forward to <a hall>] History: none."}
+    assert read_letter(prompted, OUTPUTS[0][0]) is None and read_letter(prompted, " Action: B.") == "B"
+
+
+def test_forward_baseline_is_the_recorded_rule_with_an_oracle_stop():
+    assert forward_baseline({"gt_letter": "C", "forward": "B"}) == "B"
+    assert forward_baseline({"gt_letter": "A", "forward": "B"}) == "A"  # the oracle stop
+    with pytest.raises(ValueError, match="'forward' field.*rebuild the labels with `dvvln labels`"):
+        forward_baseline({"gt_letter": "C", "directions": ["stop", "go forward"]})
+
+
+def test_step_accuracy_refuses_labels_without_the_forward_field():
+    from dvvln.llm.scripted import ScriptedBackend
+
+    backend = ScriptedBackend.from_rules([("", " Action: B.")])
+    records = [{"task": "cot", "episode_id": "1", "step": 0, "gt_letter": "B", "n_options": 2, "prompt": "Output:"}]
+    with pytest.raises(ValueError, match="1 of 1 records have no 'forward' field.*`dvvln labels`"):
+        step_accuracy(backend, records)
+    assert step_accuracy(backend, [dict(records[0], forward="B")])["forward_with_oracle_stop"] == 1.0
 
 
 def test_bias_tuning_teaches_a_tiny_model_the_action_format(tmp_path: Path):
@@ -33,7 +75,7 @@ def test_bias_tuning_teaches_a_tiny_model_the_action_format(tmp_path: Path):
         options = prompts.letter_options(["stop"] + ["go forward to a hallway"] * (1 + i % 3))
         records.append({
             "task": "act", "episode_id": str(i), "step": 0, "gt_letter": "B", "n_options": len(options),
-            "directions": ["stop"] + ["go forward"] * (len(options) - 1),
+            "directions": ["stop"] + ["go forward"] * (len(options) - 1), "forward": "B",
             "prompt": prompts.build_task_prompt("act", f"Walk ahead {i} metres.", options, []),
             "target": prompts.action_target("B"),
         })
@@ -59,7 +101,7 @@ def test_step_accuracy_reports_first_steps_apart():
     backend = ScriptedBackend.from_rules([("History: none", " Action: C."), ("", " Action: B.")])
     directions = ["stop", "go forward", "go back"]
     records = [{"task": "cot", "episode_id": "1", "step": step, "gt_letter": gt, "n_options": 3,
-                "directions": directions, "prompt": f"Observation: [...] History: {history}.\nOutput:"}
+                "directions": directions, "forward": "B", "prompt": f"Observation: [...] History: {history}.\nOutput:"}
                for step, gt, history in [(0, "C", "none"), (1, "B", "Step 1. go back"), (2, "A", "Step 2. go forward"),
                                          (0, "B", "none")]]
     report = step_accuracy(backend, records)

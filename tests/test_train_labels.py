@@ -149,9 +149,12 @@ def test_straight_first_labels_letter_the_expert_move_by_turn_size(tmp_path, spa
 def test_gt_letter_is_the_env_option_of_the_next_viewpoint(caption_world):
     graphs = GraphStore(connectivity_dir(caption_world))
     observations = ObservationBuilder(NavGPTCaptions(caption_world))
-    for episode in load_episodes(caption_world, "r2r", "train"):
+    episodes = load_episodes(caption_world, "r2r", "train")
+    assert episodes
+    for episode in episodes:
         steps = replay_episode(episode, graphs, observations)
         path = episode.reference_path
+        assert len(path) >= 2 and len(steps) == len(path)  # one step per reference viewpoint, the last a stop
         for t, (observation, letter, history, view) in enumerate(steps):
             assert observation.viewpoint == path[t]
             if t + 1 < len(path):

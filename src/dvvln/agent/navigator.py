@@ -5,6 +5,10 @@ episodes; with ``greedy_candidate`` the first is the temperature-0 decode, one m
 call), keep the distinct parsable actions in decoding order, execute at once when
 they all agree, and otherwise let the selector verify and choose (one call per
 verifier for all episodes).
+
+It is an env ``NavAgent`` (``reset``/``act``), driven by the one episode loop
+``dvvln.env.agents.run_agent`` like the reference agents; the evaluation runner splits
+``act`` into :meth:`Navigator.contexts` and :meth:`Navigator.decide` to trace and cost it.
 """
 
 from __future__ import annotations
@@ -18,10 +22,13 @@ from dvvln.agent.parser import FALLBACK_RULE, parse_cot
 from dvvln.agent.prompts import build_navigation_prompt
 from dvvln.agent.selectors import Selector, derive_seed
 from dvvln.agent.verification import Candidate, DecisionContext
-from dvvln.env.observations import Observation
+from dvvln.env.datasets import Episode
+from dvvln.env.nav_env import NavEnv
+from dvvln.env.observations import Observation, forward_letter
+from dvvln.env.teacher import Teacher
 from dvvln.llm.base import LLMBackend
 
-__all__ = ["Navigator", "NavigatorConfig", "Decision", "FALLBACK_RULE", "forward_fallback", "CANDIDATE_RULES"]
+__all__ = ["Navigator", "NavigatorConfig", "Decision", "FALLBACK_RULE", "CANDIDATE_RULES"]
 
 CANDIDATE_RULES = ("per-action", "per-sample")
 """What the verifiers score when the K samples disagree.
@@ -74,22 +81,16 @@ class Decision:
             # where each option leads (None: stop), so a trace can be scored against a reference path
             "targets": {o.letter: o.viewpoint for o in context.observation.options},
             # what the instruction-free forward rule would take here: an in-run baseline
-            "forward": forward_fallback(context.observation),
+            "forward": forward_letter(context.observation),
             "samples": self.samples, "candidates": [c.trace() for c in self.candidates], "choice": self.letter,
             "verified": self.verified, "skipped": self.skipped, "fallback": self.fallback,
             **({"teacher": sorted(context.teacher)} if context.teacher is not None else {}),
         }
 
 
-def forward_fallback(observation: Observation) -> str:
-    """Documented rule for a step with no parsable sample: the smallest turn, else stop."""
-    moves = [o for o in observation.options if not o.is_stop]
-    if not moves:
-        return "A"
-    return min(moves, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
-
-
 class Navigator:
+    name = "navigator"
+
     def __init__(self, backend: LLMBackend, selector: Selector, extractor: Optional[EntityExtractor] = None,
                  config: Optional[NavigatorConfig] = None):
         self.backend = backend
@@ -99,6 +100,31 @@ class Navigator:
         self.counts: Counter = Counter()
         self._entity_cache: dict[str, list[str]] = {}
 
+    # -- the env agent seam (dvvln.env.agents.NavAgent) -------------------------------
+    def reset(self, episodes: Sequence[Episode]) -> None:
+        """Nothing to forget: a decision's history comes from the env state, and the
+        counts and entity cache span runs on purpose."""
+
+    def act(self, env: NavEnv, indices: Sequence[int], observations: Sequence[Observation]) -> list[str]:
+        """One letter per active episode (the controlled verifiers need the teacher on
+        the contexts: decide on :meth:`contexts` with one)."""
+        return [decision.letter for decision in self.decide(self.contexts(env, indices, observations))]
+
+    def contexts(self, env: NavEnv, indices: Sequence[int], observations: Sequence[Observation],
+                 teacher: Optional[Teacher] = None) -> list[DecisionContext]:
+        """The decision contexts of the active episodes of ``env``; ``teacher`` puts the
+        teacher letters on each (for the controlled verifiers and the traces)."""
+        contexts = []
+        for index, observation in zip(indices, observations):
+            state = env.states[index]
+            contexts.append(self.context(state.episode.episode_id, state.moves, state.episode.instruction,
+                                         observation, state.history))
+        if teacher is not None:
+            for index, context in zip(indices, contexts):
+                context.teacher = teacher.letters(env.graph(index), env.states[index].episode, context.observation)
+        return contexts
+
+    # -- decisions -----------------------------------------------------------------
     def entities(self, instruction: str) -> list[str]:
         cached = self._entity_cache.get(instruction)
         if cached is None:
@@ -175,7 +201,8 @@ class Navigator:
             actions = {c.letter for c in ordered}
             if not ordered:
                 self.counts["fallback_decisions"] += 1
-                decisions.append(Decision(forward_fallback(context.observation), [], list(samples), fallback=True))
+                # FALLBACK_RULE: the instruction-free forward rule (env.observations.forward_letter)
+                decisions.append(Decision(forward_letter(context.observation), [], list(samples), fallback=True))
             elif len(actions) == 1:
                 if selector.samples > 1:
                     self.counts["skipped_verification"] += 1

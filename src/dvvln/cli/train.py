@@ -136,8 +136,19 @@ def train(
     warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
     from dvvln.env.errors import DataFormatError
     from dvvln.llm.hub import ModelLoadError
-    from dvvln.train.trainer import TrainConfig, command_line, train as run_train, train_both
+    from dvvln.train.config import TrainConfig, command_line
+    from dvvln.train.trainer import train as run_train, train_both
 
+    if val_accuracy > 0 and val is not None:
+        # refuse labels the accuracy report cannot read before training, not after
+        from dvvln.train.data import read_records
+        from dvvln.train.evaluate import check_forward_field
+
+        try:
+            check_forward_field(read_records(val, tasks=("cot", "act"), limit=val_accuracy))
+        except (DataFormatError, FileNotFoundError, ValueError) as error:
+            typer.echo(f"error: --val-accuracy: {error}", err=True)
+            raise typer.Exit(2) from error
     try:
         config = TrainConfig(
             train=str(train_file), out=str(out), val=str(val) if val else None, model=model, method=method,

@@ -1,25 +1,42 @@
-"""Reference agents: sanity anchors and instruction-free baselines.
+"""The agent seam, the one episode loop, and the reference agents.
 
-They act through the same observations as the LLM agent, so they also exercise the
-observation and environment code.
+:class:`NavAgent` is the seam every agent implements, the reference agents here and
+the LLM navigator (``dvvln.agent.navigator.Navigator``) alike: ``reset(episodes)``
+before a lock-step run over those episodes, then ``act(env, indices, observations)``
+once per step with the active episodes (habitat-lab's two-method ``Agent``).
+:func:`run_agent` is the one episode loop that drives any of them: ``dvvln baseline``
+runs a reference agent with it, the evaluation runner (``dvvln.eval.runner``) the
+navigator.
+
+The reference agents act through the same observations as the LLM agent, so they also
+exercise the observation and environment code.
 """
 
 from __future__ import annotations
 
 import hashlib
-from typing import Protocol, Sequence
+from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
-from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import Observation
+from dvvln.env.datasets import Episode
+from dvvln.env.nav_env import EpisodeState, NavEnv
+from dvvln.env.observations import Observation, forward_letter
 
 
 class NavAgent(Protocol):
+    """What :func:`run_agent` drives: two methods."""
+
     name: str
 
+    def reset(self, episodes: Sequence[Episode]) -> None:
+        """Forget per-episode state: a lock-step run over ``episodes`` (the env's, in its
+        order; the env's indices refer to them) begins."""
+        ...
+
     def act(self, env: NavEnv, indices: Sequence[int], observations: Sequence[Observation]) -> list[str]:
-        """One option letter per active episode."""
+        """One option letter per active episode: ``indices`` into ``env.states``, with
+        the observation at each (``env.observe(i)``)."""
         ...
 
 
@@ -33,6 +50,9 @@ class ShortestPathAgent:
     """Follows the graph-shortest path to the goal viewpoint: SR = SPL = 100 by construction."""
 
     name = "oracle"
+
+    def reset(self, episodes):
+        pass
 
     def act(self, env, indices, observations):
         letters = []
@@ -58,13 +78,21 @@ class RandomWalkAgent:
         self.min_moves = min_moves
         self._rngs: dict[str, np.random.Generator] = {}
 
+    def _rng(self, episode_id: str) -> np.random.Generator:
+        return np.random.default_rng(episode_seed(self.seed, episode_id))
+
+    def reset(self, episodes):
+        """Every episode's walk starts from its own seed again."""
+        self._rngs = {e.episode_id: self._rng(e.episode_id) for e in episodes}
+
     def act(self, env, indices, observations):
         letters = []
         for index, observation in zip(indices, observations):
             state = env.states[index]
-            rng = self._rngs.setdefault(
-                state.episode.episode_id, np.random.default_rng(episode_seed(self.seed, state.episode.episode_id))
-            )
+            episode_id = state.episode.episode_id
+            rng = self._rngs.get(episode_id)
+            if rng is None:  # driven without reset
+                rng = self._rngs[episode_id] = self._rng(episode_id)
             choices = observation.options if state.moves >= self.min_moves else observation.options[1:]
             if not choices:
                 choices = observation.options
@@ -81,17 +109,18 @@ class ForwardHeuristicAgent:
     def __init__(self, moves: int = 4):
         self.moves = moves
 
+    def reset(self, episodes):
+        pass
+
     def act(self, env, indices, observations):
+        """The forward rule (env.observations.forward_letter), visited viewpoints last."""
         letters = []
         for index, observation in zip(indices, observations):
             state = env.states[index]
-            moves = [o for o in observation.options if not o.is_stop]
-            if state.moves >= self.moves or not moves:
+            if state.moves >= self.moves:
                 letters.append("A")
                 continue
-            visited = {p[0] for p in state.trajectory}
-            moves.sort(key=lambda o: (o.viewpoint in visited, abs(o.relative_heading), o.letter))
-            letters.append(moves[0].letter)
+            letters.append(forward_letter(observation, avoid={p[0] for p in state.trajectory}))
         return letters
 
 
@@ -105,10 +134,27 @@ def make_agent(name: str, seed: int = 0, moves: int = 4) -> NavAgent:
     raise ValueError(f"unknown reference agent {name!r}: use oracle, random or heuristic")
 
 
-def run_agent(env: NavEnv, agent: NavAgent) -> dict[str, list[list]]:
-    """Drive every episode to the end in lock step; returns leaderboard trajectories."""
-    while not env.all_done:
+def run_agent(env: NavEnv, agent: NavAgent,
+              on_finished: Optional[Callable[[int, EpisodeState], None]] = None) -> dict[str, list[list]]:
+    """The episode loop: reset the agent on the env's episodes, then drive every episode
+    to the end in lock step (each step, all active episodes act at once); returns
+    leaderboard trajectories.
+
+    ``on_finished(index, state)`` is called once per episode as soon as it has ended,
+    before the next step is taken (in index order within a step), so a caller can
+    write each finished episode at once.
+    """
+    agent.reset(env.episodes)
+    reported: set[int] = set()
+    while True:
+        if on_finished is not None:
+            for index, state in enumerate(env.states):
+                if state.done and index not in reported:
+                    reported.add(index)
+                    on_finished(index, state)
         indices = env.active
+        if not indices:
+            break
         observations = [env.observe(i) for i in indices]
         letters = agent.act(env, indices, observations)
         env.step(dict(zip(indices, letters)))

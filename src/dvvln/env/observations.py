@@ -208,6 +208,17 @@ class NavGPTObjects:
         return list(dict.fromkeys(names))
 
 
+class NoCaptions:
+    """A caption source with no captions (every option reads :data:`MISSING_CAPTION`):
+    option letters, turns and targets depend on the graph alone, so code that needs only
+    those (e.g. rebuilding the options a recorded step was offered) needs no captions."""
+
+    name = "none"
+
+    def caption(self, scan: str, viewpoint: str, heading: float, elevation: float = 0.0) -> Optional[str]:
+        return None
+
+
 def _clean_caption(text: str) -> str:
     """One line, no final period, and a lower-case first word (unless it is an acronym
     such as "TV"), so a caption that starts with "A bedroom" never reads as option A."""
@@ -312,6 +323,29 @@ class Observation:
 
     def text(self) -> str:
         return "[" + ", ".join(o.text for o in self.options) + "]"
+
+
+FORWARD_RULE = (
+    "the move with the smallest absolute turn (|relative_heading|; ties to the shorter, then "
+    "the earlier letter, so B before AA), moves to avoided viewpoints after all others; stop "
+    "(A) when there is no move"
+)
+"""The instruction-free forward rule, in words: what :func:`forward_letter` computes."""
+
+
+def forward_letter(observation: Observation, avoid: Collection[str] = ()) -> str:
+    """The instruction-free forward rule (:data:`FORWARD_RULE`), the one definition of it.
+
+    Its users: the navigator's fallback for a step with no parsable sample and the
+    ``forward`` field of its traces, the forward heuristic agent (which avoids the
+    viewpoints it has visited), the ``forward`` field of label records (the step-accuracy
+    baseline) and the teacher's tie-break among several shortest-path moves (which
+    avoids the moves that are not the teacher's).
+    """
+    moves = [o for o in observation.options if not o.is_stop]
+    if not moves:
+        return "A"
+    return min(moves, key=lambda o: (o.viewpoint in avoid, abs(o.relative_heading), len(o.letter), o.letter)).letter
 
 
 DEFAULT_CAPTION_WORDS = 12

@@ -26,6 +26,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from dvvln.agent.navigator import Navigator
 from dvvln.agent.selectors import most_voted
+from dvvln.env.agents import run_agent
 from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
@@ -76,6 +77,38 @@ def _repair_tail(path: Path) -> None:
         cut = data.rfind(b"\n") + 1
         with open(path, "r+b") as handle:
             handle.truncate(cut)
+
+
+class TracingAgent:
+    """The navigator as the episode loop drives it (``dvvln.env.agents.run_agent``),
+    keeping what ``results.jsonl`` records of each episode: its per-step traces (with the
+    teacher letters) and its share of the backend cost of every lock-step phase it took
+    part in (a phase serves every active episode, so its cost is shared equally)."""
+
+    def __init__(self, navigator: Navigator, teacher: Teacher):
+        self.navigator = navigator
+        self.teacher = teacher
+        self.name = navigator.name
+        self.traces: list[list[dict]] = []
+        self.costs: list[dict] = []
+
+    def reset(self, episodes: Sequence[Episode]) -> None:
+        self.navigator.reset(episodes)
+        self.traces = [[] for _ in episodes]
+        self.costs = [dict.fromkeys(COST_KEYS, 0.0) for _ in episodes]
+
+    def act(self, env: NavEnv, indices: Sequence[int], observations: Sequence) -> list[str]:
+        contexts = self.navigator.contexts(env, indices, observations, teacher=self.teacher)
+        usage = self.navigator.backend.usage
+        before = _cost_counters(usage)
+        decisions = self.navigator.decide(contexts)
+        after = _cost_counters(usage)
+        share = [(b - a) / len(indices) for a, b in zip(before, after)]
+        for index, context, decision in zip(indices, contexts, decisions):
+            self.traces[index].append(decision.trace(context))
+            for key, value in zip(COST_KEYS, share):
+                self.costs[index][key] += value
+        return [decision.letter for decision in decisions]
 
 
 @dataclass
@@ -250,38 +283,16 @@ class EvalRunner:
         if callable(clear_prefix_cache):
             clear_prefix_cache()
         env = NavEnv(group, self.graphs, self.observer, avoid_revisits=self.avoid_revisits)
-        traces: list[list[dict]] = [[] for _ in group]
-        costs: list[dict] = [dict.fromkeys(COST_KEYS, 0.0) for _ in group]
-        usage = self.navigator.backend.usage
-        written = set()
+        agent = TracingAgent(self.navigator, self.teacher)
         finished = 0
+
+        def write(index: int, state) -> None:
+            nonlocal finished
+            self._write(sink, state, agent.traces[index], agent.costs[index])
+            finished += 1
+
         begin = time.perf_counter()
-        while True:
-            active = env.active
-            for i, state in enumerate(env.states):
-                if state.done and i not in written:
-                    self._write(sink, state, traces[i], costs[i])
-                    written.add(i)
-                    finished += 1
-            if not active:
-                break
-            contexts = [
-                self.navigator.context(env.states[i].episode.episode_id, env.states[i].moves,
-                                       env.states[i].episode.instruction, env.observe(i), env.states[i].history)
-                for i in active
-            ]
-            for i, context in zip(active, contexts):
-                context.teacher = self.teacher.letters(env.graph(i), env.states[i].episode, context.observation)
-            before = _cost_counters(usage)
-            decisions = self.navigator.decide(contexts)
-            after = _cost_counters(usage)
-            # a lock-step phase serves every active episode: its cost is shared equally
-            share = [(b - a) / len(active) for a, b in zip(before, after)]
-            for i, context, decision in zip(active, contexts, decisions):
-                traces[i].append(decision.trace(context))
-                for key, value in zip(COST_KEYS, share):
-                    costs[i][key] += value
-            env.step({i: d.letter for i, d in zip(active, decisions)})
+        run_agent(env, agent, on_finished=write)
         self.seconds += time.perf_counter() - begin
         return finished
 

@@ -1,45 +1,67 @@
 """Step accuracy of a tuned model on held-out teacher-forced steps.
 
 The model generates its own CoT greedily and the action letter is read from what it
-wrote; scoring a letter directly after "Output:" would under-report a CoT-trained
-model (DESIGN.md 7). Baselines computed from the same records put the number in
-context: chance (1 / options) and the rule "go forward (else the first move), stopping
-at the last step" (it knows when to stop, so it is an optimistic bar).
+wrote, by the navigator's own parser (``dvvln.agent.parser.parse_cot``: the letter after
+``Action:``, else after ``View match:``), so the metric reads the letter the navigator
+would execute; scoring a letter directly after "Output:" would under-report a
+CoT-trained model (DESIGN.md 7). Baselines computed from the same records put the
+number in context: chance (1 / options) and the instruction-free forward rule
+(``dvvln.env.observations.forward_letter``, which the label builder records as each
+record's ``forward``) with an oracle stop: it stops where the expert stops, so it is an
+optimistic bar.
 """
 
 from __future__ import annotations
 
-import re
 from collections import defaultdict
 from typing import Optional, Sequence
 
+from dvvln.agent.parser import parse_cot
 from dvvln.agent.prompts import MEV_ACTION_PREFIX, prompt_observation_options
+from dvvln.env.observations import option_letter
 from dvvln.llm.base import LLMBackend
 
-_ACTION = re.compile(r"Action:\s*([A-Z]{1,2})\b")
+FORWARD_FIELD = "forward"
+"""The label record field holding the forward rule's letter at the record's step."""
 
 
-def parse_action(text: str) -> Optional[str]:
-    """The letter after the first ``Action:``; None when the output has no action."""
-    match = _ACTION.search(text)
-    return match.group(1) if match else None
+def record_letters(record: dict) -> list[str]:
+    """The option letters of a record's step: ``n_options`` of them (A, B, ...), else
+    the ones its prompt lists."""
+    if record.get("n_options") is not None:
+        return [option_letter(i) for i in range(int(record["n_options"]))]
+    letters = [option.split(".", 1)[0].strip() for option in prompt_observation_options(record.get("prompt", ""))]
+    if not letters:
+        raise ValueError(f"record {record.get('episode_id')} step {record.get('step')}: neither n_options nor "
+                         "an observation in its prompt says which letters are options")
+    return letters
 
 
-def forward_rule(record: dict) -> str:
-    """Baseline letter: stop at the last step, else the first "go forward" option, else B."""
+def read_letter(record: dict, output: str) -> Optional[str]:
+    """The letter the navigator would read from ``output`` at the record's step; None
+    when the output is unparsable."""
+    return parse_cot(output, record_letters(record)).action
+
+
+def check_forward_field(records: Sequence[dict]) -> None:
+    """Refuse records written before the label builder recorded the forward rule."""
+    missing = [r for r in records if FORWARD_FIELD not in r]
+    if missing:
+        first = missing[0]
+        raise ValueError(
+            f"{len(missing)} of {len(records)} records have no {FORWARD_FIELD!r} field (the forward rule's letter "
+            f"at the step; e.g. episode {first.get('episode_id')} step {first.get('step')}): they were written "
+            "before the label builder recorded it; rebuild the labels with `dvvln labels`")
+
+
+def forward_baseline(record: dict) -> str:
+    """The baseline's letter at a labelled step: stop where the expert stops (the oracle
+    stop), else the forward rule's letter recorded in the record's ``forward`` field."""
     if record["gt_letter"] == "A":
         return "A"
-    directions = record.get("directions") or []
-    for index, direction in enumerate(directions):
-        if direction == "go forward":
-            return _letter(index)
-    return "B" if len(directions) != 1 else "A"
-
-
-def _letter(index: int) -> str:
-    from dvvln.env.observations import option_letter
-
-    return option_letter(index)
+    if FORWARD_FIELD not in record:
+        check_forward_field([record])
+    return record[FORWARD_FIELD]
 
 
 def step_accuracy(
@@ -50,10 +72,13 @@ def step_accuracy(
 ) -> dict:
     """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``),
     also on episodes' first steps alone: on R2R the first move decides most episodes and
-    is the one the go-forward rule gets least often right."""
+    is the one the forward rule gets least often right. Every record needs the
+    ``forward`` field the label builder writes (older labels are refused: rebuild them
+    with ``dvvln labels``)."""
     usable = [r for r in records if r.get("task") in ("cot", "act") and r.get("gt_letter")]
     if not usable:
         raise ValueError("no cot/act records with gt_letter to evaluate")
+    check_forward_field(usable)
     outputs: list[str] = []
     for start in range(0, len(usable), batch_size):
         chunk = usable[start : start + batch_size]
@@ -61,7 +86,7 @@ def step_accuracy(
                                  max_new_tokens=max_new_tokens, stop=("\n",))
         outputs.extend(t[0] if t else "" for t in texts)
     correct = parsed = stop_total = stop_correct = 0
-    letters = [parse_action(text) for text in outputs]
+    letters = [read_letter(record, text) for record, text in zip(usable, outputs)]
     for record, letter in zip(usable, letters):
         parsed += letter is not None
         correct += letter == record["gt_letter"]
@@ -70,7 +95,7 @@ def step_accuracy(
             stop_correct += letter == "A"
     n = len(usable)
     chance = sum(1.0 / max(1, int(r.get("n_options", 1))) for r in usable) / n
-    forward = sum(forward_rule(r) == r["gt_letter"] for r in usable) / n
+    forward = sum(forward_baseline(r) == r["gt_letter"] for r in usable) / n
     first = [(r, letter) for r, letter in zip(usable, letters) if r.get("step") == 0]
     return {
         "steps": n,
@@ -81,7 +106,7 @@ def step_accuracy(
         "forward_with_oracle_stop": forward,
         "first_steps": len(first),
         "first_step_accuracy": sum(letter == r["gt_letter"] for r, letter in first) / len(first) if first else None,
-        "first_step_forward": sum(forward_rule(r) == r["gt_letter"] for r, _ in first) / len(first) if first else None,
+        "first_step_forward": sum(forward_baseline(r) == r["gt_letter"] for r, _ in first) / len(first) if first else None,
         "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
                      for r, t in list(zip(usable, outputs))[:5]],
     }

@@ -49,7 +49,7 @@ from typing import Iterable, Iterator, Optional, Sequence
 from dvvln.agent import prompts
 from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import Observation, ObservationBuilder
+from dvvln.env.observations import Observation, ObservationBuilder, forward_letter
 from dvvln.env.teacher import Teacher
 from dvvln.agent.entities import EntityExtractor
 from dvvln.train.entities import occurs_in
@@ -291,6 +291,8 @@ class LabelBuilder:
             "landmark_source": step.landmark_source,
             "n_options": len(step.observation.options),
             "directions": [o.direction for o in step.observation.options],
+            # the instruction-free forward rule's letter here: the step-accuracy baseline
+            "forward": forward_letter(step.observation),
             "option_order": step.observation.order,
             **({"off_path": True, "deviation": step.deviation} if step.deviation is not None else {}),
         }

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 from dvvln.env.datasets import Episode
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import Observation, ObservationBuilder
+from dvvln.env.observations import Observation, ObservationBuilder, forward_letter
 from dvvln.env.teacher import Teacher
 from dvvln.train.matching import ViewRef
 
@@ -40,10 +40,13 @@ class OffPathState:
 
 
 def teacher_letter(teacher: Teacher, graphs: GraphStore, episode: Episode, observation: Observation) -> str:
-    """One teacher letter: stop, or the teacher move with the smallest turn (then the earlier letter)."""
+    """One teacher letter: stop, or the forward rule's pick among the teacher moves (the
+    smallest turn, then the earlier letter: env.observations.forward_letter)."""
     letters = teacher.letters(graphs.get(episode.scan), episode, observation)
-    options = [observation.option(letter) for letter in letters]
-    return min(options, key=lambda o: (not o.is_stop, abs(o.relative_heading), len(o.letter), o.letter)).letter
+    stop = [o.letter for o in observation.options if o.is_stop and o.letter in letters]
+    if stop:
+        return stop[0]
+    return forward_letter(observation, avoid={o.viewpoint for o in observation.options if o.letter not in letters})
 
 
 def _view(episode: Episode, observation: Observation, letter: str, builder: ObservationBuilder) -> ViewRef:
