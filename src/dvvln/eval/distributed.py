@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
-from dvvln.eval.runner import RESULTS, EvalRunner, _repair_tail, check_verifiers, read_results, warn_on_other_numerics
+from dvvln.eval.runner import RESULTS, EvalRunner, repair_tail, check_verifiers, read_results, warn_on_other_numerics
 from dvvln.eval.setup import EvalData, EvalSettings, make_backend, make_navigator
 from dvvln.llm.base import TokenUsage
 
@@ -83,7 +83,7 @@ class ResultSink:
     def __init__(self, out: Path, wanted: Optional[set[str]] = None):
         self.path = Path(out) / RESULTS
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        _repair_tail(self.path)
+        repair_tail(self.path)
         self.done: set[str] = set(read_results(self.path))
         self.wanted = wanted
         self.duplicates_dropped = 0

@@ -68,7 +68,7 @@ def read_results(path: Path) -> dict[str, dict]:
     return done
 
 
-def _repair_tail(path: Path) -> None:
+def repair_tail(path: Path) -> None:
     """Cut a torn last line so appended records start on a fresh line."""
     if not path.is_file():
         return
@@ -263,7 +263,7 @@ class EvalRunner:
         only a group the kill fell inside runs with fewer members.
         """
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        _repair_tail(self.results_path)
+        repair_tail(self.results_path)
         skip = set(skip)
         size = self.batch_episodes or max(1, len(episodes))
         finished = 0
