@@ -54,7 +54,7 @@ def test_eval_command_with_a_real_tiny_model(line_world, tiny_model, tmp_path):
     assert CliRunner().invoke(app, args).exit_code == 0
     assert (out / "results.jsonl").read_text() == before
     # the arithmetic is recorded, and --autocast chooses it
-    from dvvln.llm.hf import cpu_has_fast_bf16, cpu_kernel_family
+    from dvvln.llm.numerics import cpu_has_fast_bf16, cpu_kernel_family
 
     bf16 = f"{cpu_kernel_family()}:float32+bf16-autocast+fp32-scores"
     assert metrics["numerics"] == {(bf16 if cpu_has_fast_bf16() else f"{cpu_kernel_family()}:float32"): 1}
@@ -92,17 +92,17 @@ def test_unknown_adapter_is_clear():
 def test_evaluation_letters_options_the_way_the_adapter_was_trained(line_world, tmp_path):
     import shutil
 
-    from dvvln.cli.evaluate import _settings
+    from dvvln.cli.common import settings_from
 
-    assert _settings(adapter="world", model=None, backend="hf").option_order == "left-to-right"  # records none
-    assert _settings(adapter="none", model=None, backend="hf").option_order is None
+    assert settings_from({"backend": {"adapter": "world"}}).option_order == "left-to-right"  # records none
+    assert settings_from({"backend": {"adapter": "none"}}).option_order is None
     trained = tmp_path / "straight-adapter"
     shutil.copytree(resolve_adapter("world"), trained)
     config = json.loads((trained / "adapter_config.json").read_text())
     (trained / "adapter_config.json").write_text(json.dumps(dict(config, option_order="straight-first")))
-    settings = _settings(adapter=str(trained), model=None, backend="hf")
+    settings = settings_from({"backend": {"adapter": str(trained)}})
     assert settings.option_order == "straight-first"
-    assert _settings(adapter=str(trained), model=None, backend="hf", option_order="left-to-right").option_order == "left-to-right"
+    assert settings_from({"backend": {"adapter": str(trained)}, "option_order": "left-to-right"}).option_order == "left-to-right"
     data = load_eval_data(line_world, settings)
     assert data.observer.order == "straight-first"
     graph = data.graphs.get("scanA")

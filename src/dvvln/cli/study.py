@@ -3,17 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
-from dvvln.cli.common import DataOption
-from dvvln.cli.evaluate import (
-    AdapterOpt, AnnotationsOpt, AutocastOpt, BackendOpt, BaseUrlOpt, BatchOpt, CaptionsOpt, CaptionWordsOpt,
-    DatasetOpt, EntitiesOpt, ExampleOpt, GreedyCandidateOpt, KOpt, LimitOpt, MaxNewOpt, ModelOpt, OptionOrderOpt,
-    OutOpt, POpt, ROpt, SalienceOpt, SeedOpt, SplitOpt, TempOpt, ThreadsOpt, VTempOpt, _backend, _backend_options,
-    _load, _number_list, _settings,
-)
+from dvvln.cli.common import Run, evaluation_options, fail, number_list
+from dvvln.cli.evaluate import OutOpt
 
 study_app = typer.Typer(help="Studies over many runs of one navigator.", no_args_is_help=True)
 
@@ -22,21 +16,14 @@ def _names(text: str, allowed: tuple, option: str) -> list[str]:
     names = [part.strip() for part in text.split(",") if part.strip()]
     unknown = [n for n in names if n not in allowed]
     if unknown:
-        raise typer.BadParameter(f"{option}: {', '.join(unknown)} not among {', '.join(allowed)}")
+        fail(f"{option}: {', '.join(unknown)} not among {', '.join(allowed)}")
     return names
 
 
 @study_app.command("verifiers")
+@evaluation_options("study-verifiers", exclude=("selector", "tfv", "mev", "candidates"))
 def verifiers_command(
-    data: Optional[Path] = DataOption, annotations: Optional[Path] = AnnotationsOpt, dataset: str = DatasetOpt,
-    split: str = SplitOpt, adapter: str = AdapterOpt, out: Path = OutOpt, limit: Optional[int] = LimitOpt,
-    K: int = KOpt, P: int = POpt, R: int = ROpt, seed: int = SeedOpt, model: Optional[str] = ModelOpt,
-    backend: str = BackendOpt, base_url: Optional[str] = BaseUrlOpt, temperature: float = TempOpt,
-    verify_temperature: float = VTempOpt, captions: str = CaptionsOpt, caption_words: int = CaptionWordsOpt,
-    batch_episodes: Optional[int] = BatchOpt, entities: str = EntitiesOpt, threads: Optional[int] = ThreadsOpt,
-    example: Optional[bool] = ExampleOpt, max_new_tokens: int = MaxNewOpt, autocast: str = AutocastOpt,
-    mev_salience: str = SalienceOpt, greedy_candidate: bool = GreedyCandidateOpt,
-    option_order: Optional[str] = OptionOrderOpt,
+    run: Run, out: Path = OutOpt,
     qualities: str = typer.Option("0.5,0.6,0.7,0.8,0.9,1.0", "--qualities",
                                   help="Controlled verifier accuracies q (q = 1, the ceiling, always runs for dual)."),
     selectors: str = typer.Option("tfv,mev,dual", "--selectors", help="Selectors run with controlled verifiers."),
@@ -57,35 +44,36 @@ def verifiers_command(
     """Greedy, vote, and tfv/mev/dual with controlled verifiers at each quality q, plus the model's own dual, on the
     same episodes and seed; writes OUT/study.json, OUT/study.md and OUT/study.png."""
     from dvvln.agent.selectors import SELECTOR_NAMES
-    from dvvln.eval.study import STUDY_SELECTORS, study_verifiers
+    from dvvln.eval.study import STUDY_SELECTORS, plan_study, study_markdown, study_verifiers
 
-    levels = _number_list(qualities, float, "--qualities")
+    levels = number_list(qualities, float, "--qualities")
     if not levels or any(not 0.0 <= q <= 1.0 for q in levels):
-        raise typer.BadParameter(f"--qualities: {qualities!r} must list numbers in [0, 1]")
+        fail(f"--qualities: {qualities!r} must list numbers in [0, 1]")
     plan = dict(qualities=levels, selectors=_names(selectors, STUDY_SELECTORS, "--selectors"),
                 model_selectors=_names(model_selectors, tuple(s for s in SELECTOR_NAMES if s not in ("greedy", "vote")),
                                        "--model-selectors"),
-                temperatures=_number_list(temperatures, float, "--temperatures"),
-                temperature_qualities=_number_list(temperature_qualities, float, "--temperature-qualities"),
+                temperatures=number_list(temperatures, float, "--temperatures"),
+                temperature_qualities=number_list(temperature_qualities, float, "--temperature-qualities"),
                 per_sample=per_sample)
-    options = _backend_options(backend, autocast)
-    settings = _settings(dataset=dataset, split=split, annotations=annotations, limit=limit, captions=captions,
-                         caption_words=caption_words, K=K, P=P, R=R, temperature=temperature,
-                         verify_temperature=verify_temperature, seed=seed, batch_episodes=batch_episodes,
-                         entities=entities, example=example, max_new_tokens=max_new_tokens, mev_salience=mev_salience,
-                         greedy_candidate=greedy_candidate, option_order=option_order, adapter=adapter, model=model,
-                         backend=backend)
-    eval_data = _load(data, settings)
-    llm = _backend(backend, model, adapter, base_url, threads, options)
+    settings = run.settings
+    try:
+        rows = plan_study(settings, **plan)
+    except ValueError as error:
+        fail(error)
+    eval_data = run.load()
+    run.record(out, command_values=dict(qualities=qualities, selectors=selectors, model_selectors=model_selectors,
+                                        temperatures=temperatures, temperature_qualities=temperature_qualities,
+                                        per_sample=per_sample, memo=memo))
+    for row in rows:
+        run.record(out / row.folder, row.settings)
+    llm = run.backend()
 
-    def progress(run, metrics):
+    def progress(row, metrics):
         recall = (metrics.get("teacher") or {}).get("candidate_recall")
-        typer.echo(f"{run.folder}: SR {metrics['SR']:.1f} SPL {metrics['SPL']:.1f} ({metrics['episodes']} episodes"
+        typer.echo(f"{row.folder}: SR {metrics['SR']:.1f} SPL {metrics['SPL']:.1f} ({metrics['episodes']} episodes"
                    + (f", candidate recall {recall:.1f}%" if recall is not None else "") + ")")
 
     result = study_verifiers(llm, eval_data, settings, out, memo=memo, progress=progress, **plan)
-    from dvvln.eval.study import study_markdown
-
     typer.echo(study_markdown(result))
     typer.echo(f"wrote {out / 'study.json'}, {out / 'study.md'} and {out / 'study.png'}")
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+import numbers
+import typing
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Optional
 
@@ -62,6 +65,129 @@ def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
 
 
 ENTITY_EXTRACTORS = ("lexical", "spacy", "llm")
+BACKEND_KINDS = ("hf", "vllm", "openai")
+AUTOCAST_MODES = {"auto": "auto", "on": True, "off": False}
+#: option names that would carry a secret: keys stay in the environment, never in settings or files
+SECRET_OPTIONS = ("api_key", "apikey", "password", "secret", "token", "access_token", "auth_token", "hf_token",
+                  "authorization")
+_KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a table"}
+
+
+def is_secret_option(name: str) -> bool:
+    """Whether an option name would carry a secret (an API key, a token, a password)."""
+    name = str(name).lower()
+    return name in SECRET_OPTIONS or name.endswith(("_key", "_secret", "_password", "_token"))
+
+
+@functools.lru_cache(maxsize=None)
+def _field_types(cls) -> dict:
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for f in fields(cls):
+        hint, optional = hints[f.name], False
+        if type(None) in typing.get_args(hint):
+            optional, hint = True, next(a for a in typing.get_args(hint) if a is not type(None))
+        out[f.name] = (hint, optional)
+    return out
+
+
+def check_field(cls, name: str, value, prefix: str = ""):
+    """``value`` as field ``name`` of dataclass ``cls`` takes it (an int where a float
+    goes becomes a float), or a ValueError naming the field (``prefix`` + name)."""
+    types = _field_types(cls)
+    if name not in types:
+        raise ValueError(f"unknown key {prefix + name!r} (known: {', '.join(prefix + k for k in types)})")
+    hint, optional = types[name]
+    if value is None:
+        if optional or hint not in _KINDS:
+            return value
+        raise ValueError(f"{prefix}{name} must be {_KINDS[hint]}, got None")
+    if hint not in _KINDS:
+        return value
+    if hint in (int, float):
+        if isinstance(value, numbers.Integral) and not isinstance(value, bool):  # numpy integers too
+            return hint(value)
+        if hint is float and isinstance(value, numbers.Real) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(value, hint):
+        return value
+    raise ValueError(f"{prefix}{name} must be {_KINDS[hint]}, got {value!r}")
+
+
+def _check_fields(obj, prefix: str = "") -> None:
+    for f in fields(obj):
+        setattr(obj, f.name, check_field(type(obj), f.name, getattr(obj, f.name), prefix))
+
+
+@dataclass
+class BackendSpec:
+    """Which LLM backend a run uses and how it is built (:func:`build_backend`):
+    ``hf`` (local transformers, default the embedded SmolLM2), ``vllm`` (in-process
+    vLLM, optional extra) or ``openai`` (any OpenAI-compatible server). It holds no
+    secret: the openai backend reads its key from $DVVLN_API_KEY or $OPENAI_API_KEY."""
+
+    kind: str = "hf"
+    #: model directory or GGUF file (None: the embedded model); the served model id for openai
+    model: Optional[str] = None
+    #: shipped adapter name, adapter directory or none; with openai, what the server serves merged
+    adapter: str = "none"
+    base_url: Optional[str] = None
+    threads: Optional[int] = None
+    #: hf only: bf16 autocast over fp32 weights, auto (on CPUs with native bf16), on or off
+    autocast: str = "auto"
+    #: hf only: auto, cpu or cuda
+    device: str = "auto"
+    #: hf (auto, fp32, bf16) and vllm (its dtype names)
+    dtype: str = "auto"
+    #: further keyword arguments of the backend class (Python API, e.g. vLLM's max_model_len)
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.adapter is None or self.adapter == "":
+            self.adapter = "none"
+        if isinstance(self.autocast, bool):
+            self.autocast = "on" if self.autocast else "off"
+        _check_fields(self, "backend.")
+        self.autocast = self.autocast.lower()
+        if self.kind not in BACKEND_KINDS:
+            raise ValueError(f"unknown backend {self.kind!r}: use hf, vllm or openai")
+        if self.autocast not in AUTOCAST_MODES:
+            raise ValueError(f"--autocast must be auto, on or off, not {self.autocast!r}")
+        for name, value, kinds in (("autocast", self.autocast, ("hf",)), ("device", self.device, ("hf",)),
+                                   ("dtype", self.dtype, ("hf", "vllm"))):
+            if value != "auto" and self.kind not in kinds:
+                raise ValueError(f"--{name} applies to --backend {' or '.join(kinds)}, not {self.kind}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if self.kind == "openai" and not self.base_url:
+            raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
+        for key in self.options:
+            if not isinstance(key, str):
+                raise ValueError(f"backend.options: keys must be strings, got {key!r}")
+            if is_secret_option(key):
+                raise ValueError(f"backend.options.{key}: secrets are never settings; the openai backend reads its "
+                                 "key from $DVVLN_API_KEY or $OPENAI_API_KEY")
+            if key in _field_types(BackendSpec):
+                raise ValueError(f"backend.options.{key}: set the backend's {key} field instead")
+
+    @classmethod
+    def from_mapping(cls, mapping: dict) -> "BackendSpec":
+        """From a table (a config file's [backend]); unknown keys are errors naming them."""
+        unknown = [key for key in mapping if key not in _field_types(cls)]
+        if unknown:
+            check_field(cls, unknown[0], None, "backend.")  # raises, naming the key
+        return cls(**mapping)
+
+    def backend_kwargs(self) -> dict:
+        """The backend class's keyword arguments besides model, adapter, base_url and threads."""
+        kwargs = {}
+        if self.autocast != "auto":
+            kwargs["autocast"] = AUTOCAST_MODES[self.autocast]
+        for name in ("device", "dtype"):
+            if getattr(self, name) != "auto":
+                kwargs[name] = getattr(self, name)
+        kwargs.update(self.options)
+        return kwargs
 
 
 @dataclass
@@ -101,9 +227,20 @@ class EvalSettings:
     mev: str = "model"
     #: what verified selectors score: per-action or per-sample (agent.navigator.CANDIDATE_RULES)
     candidates: str = "per-action"
+    #: the LLM backend (a table in a config file)
+    backend: BackendSpec = field(default_factory=BackendSpec)
+    #: free-form labels recorded with the run
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if isinstance(self.backend, dict):
+            self.backend = BackendSpec.from_mapping(self.backend)
+        elif not isinstance(self.backend, BackendSpec):
+            raise ValueError(f"backend must be a BackendSpec or a table, got {self.backend!r}")
+        _check_fields(self)
+        if self.caption_words is not None and self.caption_words < 0:
+            raise ValueError(f"--caption-words must be >= 0, got {self.caption_words}")
+        self.caption_words = self.caption_words or None  # 0: whole captions, as --caption-words 0
         self.tfv = verifier_label(self.tfv, "--tfv")
         self.mev = verifier_label(self.mev, "--mev")
         for name, value, low in (("K", self.K, 1), ("P", self.P, 1), ("R", self.R, 1),
@@ -229,25 +366,28 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
     return Navigator(backend, selector, extractor or make_extractor(settings.entities, backend), config)
 
 
-def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
-                 base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
-    """Backends by name: ``hf`` (local transformers, default the embedded SmolLM2),
-    ``vllm`` (in-process vLLM, optional extra) and ``openai`` (any OpenAI-compatible
-    server: vLLM serve, SGLang, llama.cpp, dvvln serve). With ``openai`` an adapter
-    names what the server serves merged: only its prompt settings are used."""
-    adapter_path = resolve_adapter(adapter)
-    if kind == "hf":
+def build_backend(spec: BackendSpec) -> LLMBackend:
+    """The backend a spec names. With ``openai`` an adapter names what the server serves
+    merged: only its prompt settings are used."""
+    adapter_path = resolve_adapter(spec.adapter)
+    options = spec.backend_kwargs()
+    if spec.kind == "hf":
         from dvvln.llm.hf import HFBackend
 
-        return HFBackend(model or "embedded", adapter=adapter_path, threads=threads, **options)
-    if kind == "openai":
+        return HFBackend(spec.model or "embedded", adapter=adapter_path, threads=spec.threads, **options)
+    if spec.kind == "openai":
         from dvvln.llm.openai_compat import OpenAICompatBackend
 
-        if base_url is None:
-            raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
-        return OpenAICompatBackend(base_url=base_url, model=model or "default", adapter=adapter_path, **options)
-    if kind == "vllm":
-        from dvvln.llm.vllm_backend import VLLMBackend
+        return OpenAICompatBackend(base_url=spec.base_url, model=spec.model or "default", adapter=adapter_path,
+                                   **options)
+    from dvvln.llm.vllm_backend import VLLMBackend
 
-        return VLLMBackend(model if (model or adapter_path) else "embedded", adapter=adapter_path, **options)
-    raise ValueError(f"unknown backend {kind!r}: use hf, vllm or openai")
+    return VLLMBackend(spec.model if (spec.model or adapter_path) else "embedded", adapter=adapter_path, **options)
+
+
+def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
+                 base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
+    """:func:`build_backend` from keyword arguments: the spec's fields (``autocast``,
+    ``device`` and ``dtype`` among ``options`` fill theirs), the rest passed to the backend."""
+    typed = {name: options.pop(name) for name in ("autocast", "device", "dtype") if name in options}
+    return build_backend(BackendSpec(kind, model, adapter, base_url, threads, options=options, **typed))
