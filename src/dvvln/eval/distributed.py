@@ -36,12 +36,12 @@ import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
 from dvvln.eval.runner import RESULTS, EvalRunner, repair_tail, check_verifiers, read_results, warn_on_other_numerics
-from dvvln.eval.setup import EvalData, EvalSettings, make_backend, make_navigator
+from dvvln.eval.setup import BackendSpec, EvalData, EvalSettings, build_backend, make_navigator
 from dvvln.llm.base import TokenUsage
 
 SHARDS_DIR = "shards"
@@ -153,18 +153,6 @@ class _ShardRunner(EvalRunner):
         return self._results_file
 
 
-@dataclass
-class BackendSpec:
-    """How a worker builds its own backend (see :func:`dvvln.eval.setup.make_backend`)."""
-
-    kind: str = "hf"
-    model: Optional[str] = None
-    adapter: Optional[str] = None
-    base_url: Optional[str] = None
-    threads: Optional[int] = None
-    options: dict = field(default_factory=dict)
-
-
 class ShardWorker:
     """One shard's evaluation with its own backend: in a Ray task, or in-process."""
 
@@ -176,8 +164,7 @@ class ShardWorker:
         self.shard = shard
         self.attempt = attempt
         self.out = Path(out)
-        backend = make_backend(spec.kind, model=spec.model, adapter=spec.adapter, base_url=spec.base_url,
-                               threads=spec.threads, **spec.options)
+        backend = build_backend(spec)
         if wrap_backend is not None:
             backend = wrap_backend(backend, shard, attempt)
         self.backend = backend
@@ -324,7 +311,7 @@ def run_sharded(
     """Evaluate ``eval_data`` in ``workers`` Ray tasks; returns finalize()'s metrics.
 
     ``address``: a Ray cluster address, or None/"local" for a local cluster sized to
-    the workers. Each worker builds its backend with ``make_backend(backend, ...)``
+    the workers. Each worker builds its backend with ``build_backend(BackendSpec.of(backend, ...))``
     (with ``backend="openai"`` they all call the one server at ``base_url``);
     ``wrap_backend(backend, shard, attempt)`` may wrap it (e.g. a
     :class:`~dvvln.eval.faults.FaultPlan`). metrics["distributed"] reports shards,
@@ -364,9 +351,9 @@ def run_sharded(
         if pending:
             started_ray = _connect(address, workers, cpus_per_worker)
             _drive(eval_data, settings, out, sink, pending, workers, info, totals, observer_totals,
-                   BackendSpec(backend, model, adapter, base_url,
-                               threads if threads is not None else max(1, int(cpus_per_worker)),
-                               dict(backend_options or {})),
+                   BackendSpec.of(backend, model, adapter, base_url,
+                                  threads if threads is not None else max(1, int(cpus_per_worker)),
+                                  **dict(backend_options or {})),
                    wrap_backend, max_retries, cpus_per_worker, poll_seconds, progress, len(wanted))
             merge_shard_files(out, sink)
             if len(wanted) > len(pending):

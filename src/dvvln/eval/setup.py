@@ -171,6 +171,14 @@ class BackendSpec:
                 raise ValueError(f"backend.options.{key}: set the backend's {key} field instead")
 
     @classmethod
+    def of(cls, kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
+           base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> "BackendSpec":
+        """From keyword arguments: ``autocast``, ``device`` and ``dtype`` among ``options``
+        fill the spec's fields, the rest go to the backend class."""
+        typed = {name: options.pop(name) for name in ("autocast", "device", "dtype") if name in options}
+        return cls(kind, model, adapter, base_url, threads, options=options, **typed)
+
+    @classmethod
     def from_mapping(cls, mapping: dict) -> "BackendSpec":
         """From a table (a config file's [backend]); unknown keys are errors naming them."""
         unknown = [key for key in mapping if key not in _field_types(cls)]
@@ -387,7 +395,5 @@ def build_backend(spec: BackendSpec) -> LLMBackend:
 
 def make_backend(kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
                  base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> LLMBackend:
-    """:func:`build_backend` from keyword arguments: the spec's fields (``autocast``,
-    ``device`` and ``dtype`` among ``options`` fill theirs), the rest passed to the backend."""
-    typed = {name: options.pop(name) for name in ("autocast", "device", "dtype") if name in options}
-    return build_backend(BackendSpec(kind, model, adapter, base_url, threads, options=options, **typed))
+    """:func:`build_backend` of :meth:`BackendSpec.of` the same arguments."""
+    return build_backend(BackendSpec.of(kind, model, adapter, base_url, threads, **options))
