@@ -88,7 +88,7 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def tiny_llama(tmp_path_factory) -> Path:
-    """A tiny randomly initialised Llama (seed 0), built once per test session; tests
+    """A tiny randomly initialised Llama (seed 0), built once per pytest run; tests
     only read it (a module needing another seed or shape builds its own)."""
     from dvvln.llm.tiny import build_tiny_llama
 

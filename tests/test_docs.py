@@ -17,8 +17,10 @@ HISTORY = re.compile(r"\bsessions? \d|\bruns? \d\b|\brun-\d\b|time ran out|ran o
 
 def _documents() -> list[Path]:
     files = [README, *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "src").rglob("*.md")),
-             *sorted((ROOT / "src").rglob("*.py")), *sorted((ROOT / "benchmarks").glob("*.py"))]
-    return [f for f in files if f.is_file()]
+             *sorted((ROOT / "src").rglob("*.py")), *sorted((ROOT / "benchmarks").glob("*.py")),
+             *sorted((ROOT / "tests").glob("*.py"))]
+    # this file holds the pattern itself
+    return [f for f in files if f.is_file() and f.resolve() != Path(__file__).resolve()]
 
 
 def test_readme_is_short_user_documentation():
@@ -46,9 +48,11 @@ def test_no_tracked_text_tells_its_own_history():
     assert not hits, "history of the project's making:\n" + "\n".join(hits)
 
 
+# The flagged examples are put together from parts, so this file holds none of the
+# phrases it forbids elsewhere.
 @pytest.mark.parametrize("line, flagged", [
-    ("measured in session 6 on an AVX-512 CPU", True),
-    ("run 7 beats the heuristic", True),
+    (" ".join(["measured in", "session", "6 on an AVX-512 CPU"]), True),
+    (" ".join(["run", "7", "beats the heuristic"]), True),
     ("the 4 runs of the study", False),
     ("one run per row", False),
 ])
