@@ -39,7 +39,7 @@ from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import collate, plan_batches, tokenize_records
 from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
-from dvvln.train.loss import autocast_context, model_parts as _parts, target_loss_sum
+from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
 from dvvln.train.matching import LexicalMatcher
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
 
@@ -148,7 +148,7 @@ class PackedConfig(Config):
         self.real = self.padded = 0
         self.peak_gib = 0.0
         self.done = 0
-        self._parts = _parts(model)
+        self._parts = model_parts(model)
 
     def step(self, batch, timed: bool = True) -> None:
         _reset_peak()

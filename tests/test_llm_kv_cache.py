@@ -9,7 +9,7 @@ from transformers.cache_utils import DynamicLayer
 
 import dvvln.llm.prefill as hf_module
 from dvvln.llm.hf import HFBackend
-from dvvln.llm.prefill import new_cache as _new_cache
+from dvvln.llm.prefill import new_cache
 from dvvln.llm.kv_cache import GrowingLayer
 from dvvln.llm.tiny import build_tiny_llama
 
@@ -80,10 +80,10 @@ def _run(backend):
 @pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16-autocast"])
 def test_backend_results_identical_with_the_stock_cache(tiny_dir, monkeypatch, autocast):
     backend = HFBackend(tiny_dir, device="cpu", dtype="fp32", autocast=autocast)
-    assert all(isinstance(layer, GrowingLayer) for layer in _new_cache(backend.model).layers)
+    assert all(isinstance(layer, GrowingLayer) for layer in new_cache(backend.model).layers)
     growing = _run(backend)
     monkeypatch.setattr(hf_module, "growing_cache", lambda cache, headroom=0: cache)
-    assert all(type(layer) is DynamicLayer for layer in _new_cache(backend.model).layers)
+    assert all(type(layer) is DynamicLayer for layer in new_cache(backend.model).layers)
     stock = _run(backend)
     assert growing == stock  # bit-identical: attention reads the same (bf16-rounded) keys
 

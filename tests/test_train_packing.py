@@ -7,7 +7,7 @@ import torch
 
 from dvvln.agent import prompts
 from dvvln.train.data import collate, tokenize_records
-from dvvln.train.loss import autocast_context, model_parts as _parts, target_loss_sum
+from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -58,7 +58,7 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
     assert sorted(len(r.members) for r in rows) == [1, 1, 4, 4]
     assert sum(len(r) for r in rows) < 0.6 * sum(len(e) for e in examples)
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
-    decoder, head = _parts(model)
+    decoder, head = model_parts(model)
     unpacked = _loss_and_grads(model, lambda: target_loss_sum(model, collate(examples, pad)))
     packed = _loss_and_grads(model, lambda: packed_loss_sum(
         model, collate_packed(rows, pad, mask_kind_for(model)), decoder, head, autocast_context("none")))
