@@ -19,17 +19,55 @@ from typing import Any, Callable, Iterable, Mapping, NoReturn, Optional
 
 import typer
 
+from dvvln.agent.navigator import CANDIDATE_RULES
+from dvvln.agent.selectors import SELECTOR_NAMES
+from dvvln.agent.verification import SALIENCE_RULES
 from dvvln.env.data_root import resolve_data_root
-from dvvln.eval.setup import EvalSettings, adapter_option_order
+from dvvln.env.datasets import LOADERS
+from dvvln.env.observations import CAPTION_LAYOUTS, OPTION_ORDERS
+from dvvln.eval.setup import AUTOCAST_MODES, BACKEND_KINDS, ENTITY_EXTRACTORS, EvalSettings, adapter_option_order
 
 DATA_HELP = "Data root (default: $DVVLN_DATA, else ../shared/data when it exists)."
 DataOption = typer.Option(None, "--data", help=DATA_HELP)
 
+#: set by ``dvvln --debug``: errors raise, so their traceback shows
+DEBUG = {"on": False}
+
+
+def choices(names: Iterable[str]) -> str:
+    """The help placeholder of an option taking one of ``names``: ``[a|b|c]``."""
+    return "[" + "|".join(names) + "]"
+
 
 def fail(message: object) -> NoReturn:
-    """A clean one-line error and exit status 2."""
-    typer.echo(f"error: {message}", err=True)
+    """A clean one-line error and exit status 2; with ``--debug`` an exception
+    ``message`` is raised instead, so its traceback shows."""
+    if DEBUG["on"] and isinstance(message, BaseException):
+        raise message
+    typer.echo(f"error: {one_line(message)}", err=True)
     raise typer.Exit(2)
+
+
+def one_line(message: object) -> str:
+    """``message`` as one line (an exception with no text: its type)."""
+    text = " ".join(str(message).split())
+    if not text and isinstance(message, BaseException):
+        return type(message).__name__
+    return text
+
+
+def print_table(table) -> None:
+    """Print a rich table on stdout: as wide as the terminal, or, written to a file or
+    a pipe, as wide as the table needs (never squeezed to 80 columns)."""
+    from rich.console import Console
+    from rich.measure import Measurement
+
+    console = Console()
+    if not console.is_terminal:
+        wide = Console(width=100_000)
+        width = Measurement.get(wide, wide.options, table).maximum
+        console = Console(width=max(width, 80))
+    console.print(table)
 
 
 def data_root_or_exit(data: Optional[Path]) -> Path:
@@ -63,7 +101,8 @@ class SharedOption:
 _DEFAULTS = EvalSettings()
 
 
-def _shared(name: str, annotation: Any, flags: str, help: str, key: Optional[str] = None) -> SharedOption:
+def _shared(name: str, annotation: Any, flags: str, help: str, key: Optional[str] = None,
+            metavar: Optional[str] = None) -> SharedOption:
     key = key or name
     if key == "data":
         default = None
@@ -73,18 +112,20 @@ def _shared(name: str, annotation: Any, flags: str, help: str, key: Optional[str
         default = getattr(_DEFAULTS, key)
     panel = "Data" if key in ("data", "annotations", "dataset", "split", "limit") else (
         "Backend" if key.startswith("backend.") else "Agent")
-    return SharedOption(name, key, annotation, typer.Option(default, *flags.split(), help=help, rich_help_panel=panel))
+    return SharedOption(name, key, annotation, typer.Option(default, *flags.split(), help=help, metavar=metavar,
+                                                            rich_help_panel=panel))
 
 
 SHARED_OPTIONS: tuple[SharedOption, ...] = (
     # data
     _shared("data", Optional[Path], "--data", DATA_HELP),
     _shared("annotations", Optional[Path], "--annotations", "Annotation file overriding the split file."),
-    _shared("dataset", str, "--dataset", "r2r, rxr or reverie."),
+    _shared("dataset", str, "--dataset", "Dataset.", metavar=choices(LOADERS)),
     _shared("split", str, "--split", "Split name (train, val_seen, val_unseen, ...)."),
     _shared("limit", Optional[int], "--limit", "Only the first N episodes."),
     # agent
-    _shared("selector", str, "--selector", "greedy, vote, tfv, mev, dual, dual-ev or dual-adaptive."),
+    _shared("selector", str, "--selector", "How each step's action is chosen among the K candidates.",
+            metavar=choices(SELECTOR_NAMES)),
     _shared("K", int, "--K", "Candidates sampled per step."),
     _shared("P", int, "--P", "Verification samples per candidate (and per masked entity)."),
     _shared("R", int, "--R", "Instruction entities masked per step (MEV); the paper's worked example uses one."),
@@ -94,12 +135,13 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("verify_temperature", float, "--verify-temperature",
             "Temperature of verification samples (1.0 samples the model's own probability)."),
     _shared("max_new_tokens", int, "--max-new-tokens", "Longest chain of thought sampled per candidate."),
-    _shared("captions", str, "--captions", "Caption layout: navgpt-summarized, navgpt, navcot."),
+    _shared("captions", str, "--captions", "Caption layout.", metavar=choices(CAPTION_LAYOUTS)),
     _shared("caption_words", int, "--caption-words",
             "Cut option captions to N words (0 = whole); match the adapter's training labels."),
     _shared("batch_episodes", Optional[int], "--batch-episodes", "Episodes advanced in lock step (default: all)."),
     _shared("entities", str, "--entities",
-            "Entity extractor for MEV: lexical, spacy (noun chunks) or llm (the backend, prompted)."),
+            "Entity extractor for MEV: lexical, spacy (noun chunks) or llm (the backend, prompted).",
+            metavar=choices(ENTITY_EXTRACTORS)),
     _shared("example", Optional[bool], "--example/--no-example",
             "Include the in-context example in navigation prompts (default: as the adapter was trained; with no "
             "adapter, yes).", key="in_context_example"),
@@ -107,20 +149,22 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
             "Leave out options back to viewpoints the episode already visited (not the paper's agent; counted as "
             "excluded_options in metrics.json)."),
     _shared("mev_salience", str, "--mev-salience",
-            "Entities MEV masks: window (slides with the step) or predicted (the candidates' predicted landmarks)."),
+            "Entities MEV masks: window (slides with the step) or predicted (the candidates' predicted landmarks).",
+            metavar=choices(SALIENCE_RULES)),
     _shared("greedy_candidate", bool, "--greedy-candidate/--sampled-candidates",
             "Make the first of the K candidates the temperature-0 decode (K - 1 sampled); the paper samples all K."),
     _shared("option_order", Optional[str], "--option-order",
             "How moves are lettered: left-to-right or straight-first (default: the order the adapter was trained "
-            "on, recorded in its config; left-to-right without one)."),
+            "on, recorded in its config; left-to-right without one).", metavar=choices(OPTION_ORDERS)),
     _shared("tfv", str, "--tfv", "TFV's verifier: model (the LLM) or oracle:Q, a controlled verifier right with "
-            "probability Q against the teacher action (runs are labelled as such)."),
-    _shared("mev", str, "--mev", "MEV's verifier: model or oracle:Q (as --tfv)."),
+            "probability Q against the teacher action (runs are labelled as such).", metavar="[model|oracle:Q]"),
+    _shared("mev", str, "--mev", "MEV's verifier: model or oracle:Q (as --tfv).", metavar="[model|oracle:Q]"),
     _shared("candidates", str, "--candidates", "What verification scores: per-action (each distinct action once) "
-            "or per-sample (every sample, the paper's argmax over k)."),
+            "or per-sample (every sample, the paper's argmax over k).", metavar=choices(CANDIDATE_RULES)),
     # backend
-    _shared("backend", str, "--backend", "hf (local transformers), vllm (in-process vLLM, the vllm extra) or "
-            "openai (any OpenAI-compatible server, e.g. vllm serve).", key="backend.kind"),
+    _shared("backend", str, "--backend", "hf (local transformers), vllm (in-process vLLM: pip install 'dvvln[vllm]') or "
+            "openai (any OpenAI-compatible server, e.g. vllm serve).", key="backend.kind",
+            metavar=choices(BACKEND_KINDS)),
     _shared("model", Optional[str], "--model", "Model directory or GGUF file (default: the embedded "
             "SmolLM2-135M); the model name for --backend openai.", key="backend.model"),
     _shared("adapter", str, "--adapter", "Shipped adapter name (world, r2r), an adapter directory from dvvln "
@@ -132,7 +176,7 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("threads", Optional[int], "--threads", "CPU threads for the local backend.", key="backend.threads"),
     _shared("autocast", str, "--autocast", "hf backend: bf16 autocast over fp32 weights, auto (on CPUs with "
             "native bf16), on or off; results differ between the two (metrics.json records the numerics).",
-            key="backend.autocast"),
+            key="backend.autocast", metavar=choices(AUTOCAST_MODES)),
     _shared("device", str, "--device", "hf backend: auto, cpu or cuda.", key="backend.device"),
     _shared("dtype", str, "--dtype", "Weights: auto (fp32 on CPU, bf16 on a bf16-capable GPU), fp32 or bf16 "
             "(hf); vLLM's dtype names with --backend vllm.", key="backend.dtype"),
@@ -167,6 +211,8 @@ class Run:
     data: Optional[Path] = None
     config: Optional[Path] = None
     root: Optional[Path] = None
+    #: the parameters given on the command line (or the environment), by name
+    given: frozenset = frozenset()
 
     def derive(self, **changes) -> EvalSettings:
         """The settings with ``changes`` (e.g. one ablation mode), validated."""
@@ -261,7 +307,7 @@ def resolve_run(ctx: typer.Context, command: Optional[str], shared: Mapping[str,
         if file is not None and _valid(cli):
             fail(f"{file.path}: {error}")  # the file's values are at fault
         fail(error)
-    return Run(command, settings, data, config)
+    return Run(command, settings, data, config, given=frozenset(name for name in ctx.params if _given(ctx, name)))
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
@@ -347,5 +393,5 @@ def evaluation_options(command: Optional[str], *, exclude: Iterable[str] = (), i
     return decorate
 
 
-__all__ = ["DataOption", "data_root_or_exit", "fail", "number_list", "SharedOption", "SHARED_OPTIONS",
+__all__ = ["DataOption", "DEBUG", "choices", "data_root_or_exit", "fail", "one_line", "print_table", "number_list", "SharedOption", "SHARED_OPTIONS",
            "SHARED_NAMES", "settings_from", "Run", "resolve_run", "evaluation_options"]

@@ -9,6 +9,9 @@ from typing import Optional
 
 import typer
 
+from dvvln.cli.common import fail
+from dvvln.eval.setup import AUTOCAST_MODES
+
 ModelOpt = typer.Option(
     None,
     "--model",
@@ -25,16 +28,25 @@ AutocastOpt = typer.Option(
 
 
 def parse_autocast(value: str) -> bool | str:
-    """'auto' | 'on' | 'off' -> the HFBackend autocast argument."""
-    choices = {"auto": "auto", "on": True, "off": False}
-    if value.lower() not in choices:
-        raise typer.BadParameter(f"--autocast must be auto, on or off, not {value!r}")
-    return choices[value.lower()]
+    """'auto' | 'on' | 'off' -> the HFBackend autocast argument (else a one-line error)."""
+    if value.lower() not in AUTOCAST_MODES:
+        fail(f"--autocast must be auto, on or off, not {value!r}")
+    return AUTOCAST_MODES[value.lower()]
+
+
+def check_generation(n: int = 1, temperature: float = 0.0, top_p: float = 1.0, max_new_tokens: int = 1) -> None:
+    """Sampling options in range, or a one-line error before any model loads."""
+    for name, value in (("--n", n), ("--max-new-tokens", max_new_tokens)):
+        if value < 1:
+            fail(f"{name} must be >= 1, got {value}")
+    if temperature < 0:
+        fail(f"--temperature must be >= 0, got {temperature}")
+    if not 0 < top_p <= 1:
+        fail(f"--top-p must be in (0, 1], got {top_p}")
 
 
 def _fail(error: Exception) -> None:
-    typer.echo(f"error: {error}", err=True)
-    raise typer.Exit(2) from error
+    fail(error)
 
 
 def _backend(model, adapter, dtype, device, threads, autocast="auto"):
@@ -106,6 +118,7 @@ def generate(
     as_json: bool = typer.Option(False, "--json", help="Print JSON: texts and token usage."),
 ) -> None:
     """Generate completions for quick checks of a model or adapter."""
+    check_generation(n, temperature, top_p, max_new_tokens)
     backend = _backend(model, adapter, dtype, device, threads, parse_autocast(autocast))
     prompts = [backend.chat_prompt(p) for p in prompt] if chat else list(prompt)
     try:

@@ -124,14 +124,18 @@ class ForwardHeuristicAgent:
         return letters
 
 
+REFERENCE_AGENTS = ("oracle", "random", "heuristic")
+
+
 def make_agent(name: str, seed: int = 0, moves: int = 4) -> NavAgent:
+    """A reference agent by name (:data:`REFERENCE_AGENTS`)."""
     if name == "oracle":
         return ShortestPathAgent()
     if name == "random":
         return RandomWalkAgent(seed=seed)
     if name == "heuristic":
         return ForwardHeuristicAgent(moves=moves)
-    raise ValueError(f"unknown reference agent {name!r}: use oracle, random or heuristic")
+    raise ValueError(f"unknown reference agent {name!r}: choose from {', '.join(REFERENCE_AGENTS)}")
 
 
 def run_agent(env: NavEnv, agent: NavAgent,

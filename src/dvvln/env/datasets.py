@@ -77,8 +77,8 @@ def _check_path(path: list, file: Path, record_id: object) -> list[str]:
 
 def _read_json_list(path: Path) -> list:
     try:
-        data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as error:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DataFormatError(f"not valid JSON ({error})", file=path) from error
     if not isinstance(data, list):
         raise DataFormatError("expected a JSON list of records", file=path)
@@ -90,6 +90,7 @@ def _route_records(path: Path, id_field: str):
     field by field. R2R and REVERIE share this shape (one route, several instructions)."""
     for i, record in enumerate(_read_json_list(path)):
         rid = record.get(id_field, f"#{i}") if isinstance(record, dict) else f"#{i}"
+        label = f"{i} ({id_field} {rid})" if isinstance(record, dict) and id_field in record else f"{i}"
         scan = _require(record, "scan", str, path, rid)
         path_id = _require(record, "path_id", (int, str), path, rid)
         route = _check_path(_require(record, "path", list, path, rid), path, rid)
@@ -98,7 +99,7 @@ def _route_records(path: Path, id_field: str):
         for j, text in enumerate(instructions):
             if not isinstance(text, str):
                 raise DataFormatError("instructions must be strings", file=path, record=rid, field=f"instructions[{j}]")
-        yield record, rid, scan, path_id, route, heading, instructions
+        yield record, label, scan, path_id, route, heading, instructions
 
 
 def load_r2r(path: Path | str) -> list[Episode]:
@@ -109,9 +110,9 @@ def load_r2r(path: Path | str) -> list[Episode]:
             episode_id=f"{path_id}_{j}", dataset="r2r", scan=scan,
             start_viewpoint=route[0], start_heading=heading, instruction=text.strip(),
             reference_path=route, path_id=str(path_id), goal_viewpoint=route[-1],
-            max_steps=MAX_STEPS["r2r"], extra={"distance": record.get("distance")},
+            max_steps=MAX_STEPS["r2r"], extra={"distance": record.get("distance"), "record": label},
         )
-        for record, _, scan, path_id, route, heading, instructions in _route_records(path, "path_id")
+        for record, label, scan, path_id, route, heading, instructions in _route_records(path, "path_id")
         for j, text in enumerate(instructions)
     ]
 
@@ -150,7 +151,7 @@ def load_rxr(path: Path | str, languages: Optional[Sequence[str]] = RXR_ENGLISH)
                     episode_id=f"{path_id}_{instruction_id}", dataset="rxr", scan=scan,
                     start_viewpoint=route[0], start_heading=heading, instruction=text.strip(),
                     reference_path=route, path_id=str(path_id), goal_viewpoint=route[-1],
-                    language=language, max_steps=MAX_STEPS["rxr"],
+                    language=language, max_steps=MAX_STEPS["rxr"], extra={"record": rid},
                 )
             )
     return episodes
@@ -160,15 +161,15 @@ def load_reverie(path: Path | str) -> list[Episode]:
     """REVERIE v1 or v2: id ``{path_id}_{objId}_{j}``; the target object decides success."""
     path = Path(path)
     episodes = []
-    for record, rid, scan, path_id, route, heading, instructions in _route_records(path, "id"):
-        obj_id = _require(record, "objId", (int, str), path, rid)
+    for record, label, scan, path_id, route, heading, instructions in _route_records(path, "id"):
+        obj_id = _require(record, "objId", (int, str), path, label)
         for j, text in enumerate(instructions):
             episodes.append(
                 Episode(
                     episode_id=f"{path_id}_{obj_id}_{j}", dataset="reverie", scan=scan,
                     start_viewpoint=route[0], start_heading=heading, instruction=text.strip(),
                     reference_path=route, path_id=str(path_id), goal_viewpoint=route[-1],
-                    target_object_id=str(obj_id), max_steps=MAX_STEPS["reverie"],
+                    target_object_id=str(obj_id), max_steps=MAX_STEPS["reverie"], extra={"record": label},
                 )
             )
     return episodes
@@ -201,6 +202,14 @@ DERIVED_SPLITS = {"train-holdout": ("train", True), "train-rest": ("train", Fals
 """Splits cut from a file by scan: name -> (the split file, keep the holdout scans)."""
 
 
+def annotation_file(root: Path | str, dataset: str = "r2r", split: str = "val_seen",
+                    annotations: Optional[Path | str] = None) -> Path:
+    """The file :func:`load_episodes` reads: ``annotations``, else the split's file."""
+    if annotations is not None:
+        return Path(annotations)
+    return layout.split_file(Path(root), dataset, DERIVED_SPLITS.get(split, (split, None))[0])
+
+
 def load_episodes(
     root: Path | str,
     dataset: str = "r2r",
@@ -212,7 +221,7 @@ def load_episodes(
     ``train-holdout`` and ``train-rest`` are train's episodes in and outside the
     :data:`HOLDOUT_SCANS` houses."""
     source, keep = DERIVED_SPLITS.get(split, (split, None))
-    file = Path(annotations) if annotations is not None else layout.split_file(Path(root), dataset, source)
+    file = annotation_file(root, dataset, split, annotations)
     episodes = load_annotations(file, dataset)
     if keep is None:
         return episodes

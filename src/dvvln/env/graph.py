@@ -127,16 +127,18 @@ class NavGraph:
         return float(sum(self.edge_length(a, b) for a, b in zip(path, path[1:]) if a != b))
 
 
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def load_connectivity(path: Path | str, scan: Optional[str] = None) -> NavGraph:
     """Read ``<scan>_connectivity.json`` into a NavGraph (only included viewpoints)."""
     path = Path(path)
     if scan is None:
         scan = path.name.replace("_connectivity.json", "")
     try:
-        records = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise
-    except json.JSONDecodeError as error:
+        records = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DataFormatError(f"not valid JSON ({error})", file=path) from error
     if not isinstance(records, list):
         raise DataFormatError("expected a list of viewpoint records", file=path)
@@ -145,14 +147,16 @@ def load_connectivity(path: Path | str, scan: Optional[str] = None) -> NavGraph:
         for key in ("image_id", "pose", "included", "unobstructed"):
             if not isinstance(record, dict) or key not in record:
                 raise DataFormatError("missing field", file=path, record=i, field=key)
+        if not isinstance(record["image_id"], str) or not record["image_id"]:
+            raise DataFormatError("must be a non-empty string", file=path, record=i, field="image_id")
         pose = record["pose"]
-        if not isinstance(pose, list) or len(pose) != 16:
+        if not (isinstance(pose, list) and len(pose) == 16 and all(_is_number(v) for v in pose)):
             raise DataFormatError("pose must be 16 numbers", file=path, record=record["image_id"], field="pose")
-        if len(record["unobstructed"]) != len(records):
-            raise DataFormatError(
-                f"has {len(record['unobstructed'])} entries, expected {len(records)}",
-                file=path, record=record["image_id"], field="unobstructed",
-            )
+        row = record["unobstructed"]
+        if not isinstance(row, list) or len(row) != len(records):
+            count = f"{len(row)} entries" if isinstance(row, list) else f"a {type(row).__name__}"
+            raise DataFormatError(f"has {count}, expected a list of {len(records)}",
+                                  file=path, record=record["image_id"], field="unobstructed")
         ids.append(record["image_id"])
         poses.append((pose[3], pose[7], pose[11]))
         included.append(bool(record["included"]))

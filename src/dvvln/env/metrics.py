@@ -160,3 +160,15 @@ def paired_differences(scores: Sequence[EpisodeScore], other: Sequence[EpisodeSc
         low, high = bootstrap_interval(diff, samples=samples, seed=seed)
         out[key] = [round(float(diff.mean()), 4), round(low, 4), round(high, 4)]
     return out
+
+
+def json_ready(value):
+    """``value`` with every non-finite float (an undefined mean: NaN) as None, so
+    ``json.dumps`` writes valid JSON (``null``)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    return value

@@ -112,6 +112,17 @@ class NavGPTCaptions:
             self._scans[scan] = data
         return data
 
+    def check(self, scan: str, viewpoints: Sequence[str] = ()) -> None:
+        """Read the scan's caption file now (when there is one): a malformed file is a
+        DataFormatError naming it, the viewpoint and the field."""
+        path = self.folder / f"{scan}.json"
+        for viewpoint, entry in self._scan(scan).items():
+            if not isinstance(entry, list) or len(entry) != self.SECTORS:
+                raise DataFormatError(f"expected {self.SECTORS} sector captions", file=path, record=viewpoint)
+            for k, text in enumerate(entry):
+                if text is not None and not isinstance(text, str):
+                    raise DataFormatError("expected a string", file=path, record=viewpoint, field=f"[{k}]")
+
     def sector_captions(self, scan: str, viewpoint: str) -> Optional[list[str]]:
         entry = self._scan(scan).get(viewpoint)
         if entry is None:
@@ -168,6 +179,16 @@ class NavCoTCaptions:
                 self._viewpoints[key] = loaded
         return self._viewpoints[key]
 
+    def check(self, scan: str, viewpoints: Sequence[str] = ()) -> None:
+        """Read the caption files of ``viewpoints`` (those that exist) without keeping
+        them: a malformed one is a DataFormatError naming it."""
+        for viewpoint in viewpoints:
+            if (scan, viewpoint) in self._viewpoints:
+                continue
+            path = self.folder / scan / viewpoint / f"{scan}_{viewpoint}.json"
+            if path.is_file() and not isinstance(_load_json(path), dict):
+                raise DataFormatError("expected {'<scan>_<vp>_<ix>': caption}", file=path)
+
     @staticmethod
     def view_index(heading: float, elevation: float) -> int:
         return elevation_row(elevation) * 12 + sector_index(heading, 12)
@@ -190,12 +211,26 @@ class NavGPTObjects:
         self.folder = layout.navgpt_dir(Path(root)) / "objects_list"
         self._scans: dict[str, dict] = {}
 
-    def objects(self, scan: str, viewpoint: str, heading: float, max_distance: float = 3.0) -> list[str]:
+    def _scan(self, scan: str) -> dict:
         data = self._scans.get(scan)
         if data is None:
             path = self.folder / f"{scan}.json"
             data = _load_json(path) if path.is_file() else {}
-            self._scans[scan] = data  # type: ignore[assignment]
+            if not isinstance(data, dict):
+                raise DataFormatError("expected {viewpoint: [sectors of {name: {heading, distance}}]}", file=path)
+            self._scans[scan] = data
+        return data
+
+    def check(self, scan: str) -> None:
+        """Read the scan's object file now (when there is one); malformed: DataFormatError."""
+        path = self.folder / f"{scan}.json"
+        for viewpoint, sectors in self._scan(scan).items():
+            if not isinstance(sectors, list) or not all(isinstance(sector, dict) for sector in sectors):
+                raise DataFormatError("expected a list of sectors of {name: {heading, distance}}", file=path,
+                                      record=viewpoint)
+
+    def objects(self, scan: str, viewpoint: str, heading: float, max_distance: float = 3.0) -> list[str]:
+        data = self._scan(scan)
         sectors = data.get(viewpoint)
         if not sectors:
             return []
@@ -230,15 +265,25 @@ def _clean_caption(text: str) -> str:
     return text
 
 
+CAPTION_LAYOUTS = ("navgpt-summarized", "navgpt", "navcot")
+"""The caption layouts by name (``summarized`` and ``navcot-36`` are accepted aliases)."""
+CAPTION_ALIASES = {"summarized": "navgpt-summarized", "navcot-36": "navcot"}
+
+
+def check_caption_layout(layout_name: str) -> str:
+    """The layout's name, or a ValueError listing :data:`CAPTION_LAYOUTS`."""
+    name = CAPTION_ALIASES.get(layout_name, layout_name)
+    if name not in CAPTION_LAYOUTS:
+        raise ValueError(f"unknown caption layout {layout_name!r}: choose from {', '.join(CAPTION_LAYOUTS)}")
+    return name
+
+
 def caption_source(root: Path | str, layout_name: str = "navgpt-summarized") -> CaptionSource:
-    """Pick a caption layout by name: navgpt-summarized, navgpt, navcot."""
-    if layout_name in ("navgpt-summarized", "summarized"):
-        return NavGPTCaptions(root, summarized=True)
-    if layout_name == "navgpt":
-        return NavGPTCaptions(root, summarized=False)
-    if layout_name in ("navcot", "navcot-36"):
+    """Pick a caption layout by name (:data:`CAPTION_LAYOUTS`)."""
+    name = check_caption_layout(layout_name)
+    if name == "navcot":
         return NavCoTCaptions(root)
-    raise ValueError(f"unknown caption layout {layout_name!r}: use navgpt-summarized, navgpt or navcot")
+    return NavGPTCaptions(root, summarized=name == "navgpt-summarized")
 
 
 def option_letter(index: int) -> str:
@@ -378,6 +423,15 @@ class ObservationBuilder:
         self.max_caption_words = max_caption_words
         self.order = check_option_order(order)
         self.counts: Counter = Counter()
+
+    def check(self, scan: str, viewpoints: Sequence[str] = ()) -> None:
+        """Read the scan's caption and object files now: a malformed one is a
+        DataFormatError naming it (missing captions stay counted gaps)."""
+        check = getattr(self.captions, "check", None)
+        if check is not None:
+            check(scan, viewpoints)
+        if self.objects is not None:
+            self.objects.check(scan)
 
     def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True,
                 exclude: Collection[str] = ()) -> Observation:

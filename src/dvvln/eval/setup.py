@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import numbers
+import re
 import typing
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -17,7 +18,8 @@ from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
 from dvvln.agent.verification import SALIENCE_RULES, TrueFalseVerifier
 from dvvln.env import data_root as layout
-from dvvln.env.datasets import Episode, load_episodes
+from dvvln.env.checks import check_episodes
+from dvvln.env.datasets import LOADERS, Episode, annotation_file, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.objects import BBoxIndex
 from dvvln.env.observations import (
@@ -26,6 +28,7 @@ from dvvln.env.observations import (
     NavGPTObjects,
     ObservationBuilder,
     caption_source,
+    check_caption_layout,
     check_option_order,
 )
 from dvvln.llm.base import LLMBackend
@@ -67,6 +70,9 @@ def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
 ENTITY_EXTRACTORS = ("lexical", "spacy", "llm")
 BACKEND_KINDS = ("hf", "vllm", "openai")
 AUTOCAST_MODES = {"auto": "auto", "on": True, "off": False}
+#: the hf backend's weights (llm.hub) and devices (torch's names)
+HF_DTYPES = ("auto", "fp32", "bf16", "fp16", "float32", "bfloat16", "float16")
+HF_DEVICE_PATTERN = r"auto|cpu|cuda(:\d+)?|mps"
 #: option names that would carry a secret: keys stay in the environment, never in settings or files
 SECRET_OPTIONS = ("api_key", "apikey", "password", "secret", "token", "access_token", "auth_token", "hf_token",
                   "authorization")
@@ -157,6 +163,10 @@ class BackendSpec:
                                    ("dtype", self.dtype, ("hf", "vllm"))):
             if value != "auto" and self.kind not in kinds:
                 raise ValueError(f"--{name} applies to --backend {' or '.join(kinds)}, not {self.kind}")
+        if self.kind == "hf" and self.dtype.lower() not in HF_DTYPES:
+            raise ValueError(f"unknown dtype {self.dtype!r} for --backend hf: choose from {', '.join(HF_DTYPES)}")
+        if self.kind == "hf" and not re.fullmatch(HF_DEVICE_PATTERN, self.device):
+            raise ValueError(f"unknown device {self.device!r}: use auto, cpu, cuda, cuda:N or mps")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         if self.kind == "openai" and not self.base_url:
@@ -219,7 +229,7 @@ class EvalSettings:
     #: without the example), and the example for a bare model, which needs it.
     in_context_example: Optional[bool] = None
     seed: int = 0
-    batch_episodes: Optional[int] = None
+    batch_episodes: Optional[int] = 8  # lock-step group: finished episodes are saved every few minutes
     entities: str = "lexical"
     #: leave out options back to visited viewpoints (NavEnv); off is the paper's agent
     avoid_revisits: bool = False
@@ -258,6 +268,9 @@ class EvalSettings:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
         if self.temperature < 0 or self.verify_temperature < 0 or not 0 < self.top_p <= 1:
             raise ValueError("temperatures must be >= 0 and top-p in (0, 1]")
+        if self.dataset.lower() not in LOADERS:
+            raise ValueError(f"unknown dataset {self.dataset!r}: choose from {', '.join(LOADERS)}")
+        check_caption_layout(self.captions)
         if self.entities not in ENTITY_EXTRACTORS:
             raise ValueError(f"unknown entity extractor {self.entities!r}: use {', '.join(ENTITY_EXTRACTORS)}")
         make_selector(self.selector, K=self.K, P=self.P, R=self.R, tfv=self.tfv, mev=self.mev)  # names and pairings
@@ -293,6 +306,10 @@ class EvalData:
 
 
 def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
+    """The episodes, graphs and observations of a run, every file checked now (the
+    annotations, the connectivity of every scan the episodes need, their caption and
+    object files): a bad one is a DataFormatError or FileNotFoundError naming it,
+    before anything loads a model or writes a result."""
     episodes = load_episodes(root, settings.dataset, settings.split, settings.annotations)
     if settings.limit is not None:
         episodes = episodes[: settings.limit]
@@ -300,7 +317,9 @@ def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
     observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root),
                                   max_caption_words=settings.caption_words or None,
                                   order=settings.option_order or DEFAULT_OPTION_ORDER)
-    bbox = BBoxIndex(layout.bbox_dir(root)) if settings.dataset == "reverie" else None
+    check_episodes(episodes, graphs, annotation_file(root, settings.dataset, settings.split, settings.annotations),
+                   observer)
+    bbox = BBoxIndex(layout.bbox_dir(root)) if settings.dataset.lower() == "reverie" else None
     return EvalData(root, episodes, graphs, observer, bbox)
 
 
