@@ -6,14 +6,16 @@ run folder records its resolved configuration as OUT/config.toml."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional, Sequence
 
 import typer
 
 from dvvln.cli.common import Run, evaluation_options, number_list
+from dvvln.eval.progress import Reporter, exit_code_of, interrupted_message, reporting, signals_raise
 
 OutOpt = typer.Option(..., "--out", help="Output directory (results.jsonl, submission.json, metrics.json, "
                       "config.toml); runs resume here.")
@@ -21,10 +23,61 @@ RayOpt = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'loc
                       "cluster address.")
 WorkersOpt = typer.Option(2, "--workers", help="Ray workers (with --ray).")
 ModesOpt = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run.")
+QuietOpt = typer.Option(False, "--quiet", "-q", help="No status lines or progress on stderr (errors and results still "
+                        "print).")
 
 
 def modes_of(text: str) -> list[str]:
     return [m.strip() for m in text.split(",") if m.strip()]
+
+
+class Job:
+    """A long command's reporter, and what it says when a signal stops it: how many of
+    its episodes are saved in the results.jsonl of its run ``folders``."""
+
+    def __init__(self, out: Path, report: Reporter, folders: Optional[Sequence[Path]] = None, keeps: bool = True):
+        self.out, self.report, self.keeps = out, report, keeps
+        self.folders = list(folders) if folders is not None else [out]
+        self.episode_ids: Optional[set[str]] = None
+
+    def expect(self, episodes) -> None:
+        """The episodes each run folder holds when the job is done."""
+        self.episode_ids = {e.episode_id for e in episodes}
+
+    def saved(self) -> int:
+        from dvvln.eval.runner import RESULTS, read_results
+
+        return sum(len(self.episode_ids & set(read_results(folder / RESULTS))) for folder in self.folders)
+
+    def message(self) -> str:
+        if not self.keeps:
+            return interrupted_message(None, None, self.out)
+        if self.episode_ids is None:
+            return interrupted_message(0, None, self.out)
+        return interrupted_message(self.saved(), len(self.episode_ids) * len(self.folders), self.out)
+
+
+@contextlib.contextmanager
+def running(out: Path, quiet: bool, folders: Optional[Sequence[Path]] = None, keeps: bool = True) -> Iterator[Job]:
+    """Run a long command: progress on stderr (unless quiet), and SIGINT or SIGTERM
+    stop it with one line on what was saved and exit status 130 or 143."""
+    job = Job(out, Reporter(quiet=quiet), folders, keeps)
+    with reporting(job.report), signals_raise():
+        try:
+            yield job
+        except KeyboardInterrupt as stop:
+            typer.echo(job.message(), err=True)
+            raise typer.Exit(exit_code_of(stop)) from None
+
+
+def loading_data(settings) -> str:
+    return f"loading data: {settings.dataset} {settings.split}" + (
+        f", first {settings.limit} episodes" if settings.limit is not None else "")
+
+
+def loading_model(spec) -> str:
+    return f"loading the model: {spec.kind} {spec.model or 'embedded'}" + (
+        f", adapter {spec.adapter}" if spec.adapter != "none" else "")
 
 
 def record_ablation(run: Run, out: Path, modes: list[str], command_values: dict) -> None:
@@ -37,8 +90,9 @@ def record_ablation(run: Run, out: Path, modes: list[str], command_values: dict)
 
 
 def _print_rows(rows, title):
-    from rich.console import Console
     from rich.table import Table
+
+    from dvvln.cli.common import print_table
 
     table = Table(title=title)
     for column in ("mode", "episodes", "SR", "SPL", "NE", "OSR", "nDTW", "s/decision", "wall vs greedy"):
@@ -52,42 +106,61 @@ def _print_rows(rows, title):
         table.add_row(mode, str(r["episodes"]), sr, f"{r['SPL']:.1f}", f"{r['NE']:.2f}", f"{r['OSR']:.1f}",
                       f"{r['nDTW']:.1f}", f"{cost.get('wall_seconds', 0):.3f}",
                       f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-"))
-    Console().print(table)
+    print_table(table)
 
 
 @evaluation_options("eval")
-def eval_command(run: Run, out: Path = OutOpt, ray: Optional[str] = RayOpt, workers: int = WorkersOpt) -> None:
+def eval_command(run: Run, out: Path = OutOpt, ray: Optional[str] = RayOpt, workers: int = WorkersOpt,
+                 quiet: bool = QuietOpt) -> None:
     """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json, per-step traces and
     OUT/config.toml (`dvvln eval --config OUT/config.toml --out NEW` runs it again)."""
+    if ray is None and "workers" in run.given:
+        from dvvln.cli.common import fail
+
+        fail("--workers applies only with --ray")
     settings = run.settings
-    eval_data = run.load()
-    run.record(out, command_values={"ray": ray, "workers": workers})
-    if ray is not None:
-        from dvvln.eval.distributed import run_sharded
+    with running(out, quiet) as job:
+        job.report.status(loading_data(settings))
+        eval_data = run.load()
+        job.expect(eval_data.episodes)
+        run.record(out, command_values={"ray": ray, "workers": workers})
+        if ray is not None:
+            from dvvln.eval.distributed import run_sharded
+            from dvvln.eval.progress import resuming_message
 
-        spec = settings.backend
-        metrics = run_sharded(eval_data, settings, out, backend=spec.kind, model=spec.model, adapter=spec.adapter,
-                              base_url=spec.base_url, address=ray, workers=workers, threads=spec.threads,
-                              backend_options=spec.backend_kwargs())
-    else:
-        from dvvln.eval.experiments import run_one
+            if job.saved():
+                job.report.status(resuming_message(job.saved(), len(eval_data.episodes), out))
+            spec = settings.backend
+            metrics = run_sharded(eval_data, settings, out, backend=spec.kind, model=spec.model, adapter=spec.adapter,
+                                  base_url=spec.base_url, address=ray, workers=workers, threads=spec.threads,
+                                  backend_options=spec.backend_kwargs())
+        else:
+            from dvvln.eval.experiments import run_one
 
-        metrics = run_one(run.backend(), eval_data, settings, out)
+            job.report.status(loading_model(settings.backend))
+            metrics = run_one(run.backend(), eval_data, settings, out)
     typer.echo(json.dumps({k: metrics[k] for k in ("episodes", "SR", "SPL", "NE", "OSR", "nDTW", "CI", "numerics", "verifiers")
                            if k in metrics}))
     typer.echo(f"wrote {out / 'submission.json'} and {out / 'metrics.json'}")
 
 
 @evaluation_options("ablate", exclude=("selector",))
-def ablate_command(run: Run, out: Path = OutOpt, modes: str = ModesOpt) -> None:
+def ablate_command(run: Run, out: Path = OutOpt, modes: str = ModesOpt, quiet: bool = QuietOpt) -> None:
     """The paper's ablation rows (greedy, vote, tfv, mev, dual) plus the extra modes, on one split in one run."""
     from dvvln.eval.experiments import ablate
 
     settings, names = run.settings, modes_of(modes)
-    eval_data = run.load()
-    record_ablation(run, out, names, {"modes": modes})
-    rows = ablate(run.backend(), eval_data, settings, out, modes=names,
-                  progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} ({m['episodes']} episodes)"))
+    for mode in names:
+        run.derive(selector=mode)  # a wrong name fails before anything loads
+    with running(out, quiet, [out / mode for mode in names]) as job:
+        job.report.status(loading_data(settings))
+        eval_data = run.load()
+        job.expect(eval_data.episodes)
+        record_ablation(run, out, names, {"modes": modes})
+        job.report.status(loading_model(settings.backend))
+        rows = ablate(run.backend(), eval_data, settings, out, modes=names,
+                      progress=lambda mode, m: typer.echo(f"{mode}: SR {m['SR']:.1f} SPL {m['SPL']:.1f} "
+                                                          f"({m['episodes']} episodes)"))
     _print_rows(rows, f"{settings.dataset} {settings.split}: {len(eval_data.episodes)} episodes, "
                 f"K={settings.K} P={settings.P} R={settings.R} seed={settings.seed}"
                 + (", avoiding revisits (not the paper's agent)" if settings.avoid_revisits else "")
@@ -103,6 +176,7 @@ def sweep_command(
     ps: str = typer.Option("1,2,4,6", "--Ps", help="P values (at --K); empty skips the axis."),
     temperatures: str = typer.Option("", "--temperatures",
                                      help="Candidate temperatures (at --K, --P), e.g. 0.2,0.4,0.7; empty (default) skips the axis."),
+    quiet: bool = QuietOpt,
 ) -> None:
     """Sensitivity of --selector: K in 1,2,4,6,8 (at --P, default 4) and P in 1,2,4,6 (at --K, default 4), with the
     paper's plots; optionally the temperature."""
@@ -113,13 +187,17 @@ def sweep_command(
             "temperature": number_list(temperatures, float, "--temperatures")}
     points = {f"{SWEEP_AXES[axis][0]}{value}": run.derive(**{axis: value})
               for axis, values in axes.items() for value in values}
-    eval_data = run.load()
-    run.record(out, command_values={"ks": ks, "ps": ps, "temperatures": temperatures})
-    for folder, point in points.items():
-        run.record(out / folder, point)
-    result = sweep(run.backend(), eval_data, settings, out, ks=axes["K"], ps=axes["P"], temperatures=axes["temperature"],
-                   selector=settings.selector,
-                   progress=lambda name, m: typer.echo(f"{name}: SR {m['SR']:.1f} SPL {m['SPL']:.1f}"))
+    with running(out, quiet, [out / folder for folder in points]) as job:
+        job.report.status(loading_data(settings))
+        eval_data = run.load()
+        job.expect(eval_data.episodes)
+        run.record(out, command_values={"ks": ks, "ps": ps, "temperatures": temperatures})
+        for folder, point in points.items():
+            run.record(out / folder, point)
+        job.report.status(loading_model(settings.backend))
+        result = sweep(run.backend(), eval_data, settings, out, ks=axes["K"], ps=axes["P"],
+                       temperatures=axes["temperature"], selector=settings.selector,
+                       progress=lambda name, m: typer.echo(f"{name}: SR {m['SR']:.1f} SPL {m['SPL']:.1f}"))
     for axis in (a for a, values in axes.items() if values):
         typer.echo(f"{axis}: " + ", ".join(f"{p[axis]}->{p['SR']:.1f}" for p in result[axis]))
     typer.echo(f"wrote {out / 'sweep.json'} and " + ", ".join(str(out / f"sweep_{a}.png") for a, v in axes.items() if v))
@@ -153,6 +231,7 @@ def demo_command(
     seed: int = typer.Option(0, "--seed", help="Seed of the world and of every sampled draw."),
     modes: str = typer.Option("greedy,vote,tfv,mev,dual", "--modes", help="Selectors to compare (the paper's ablation rows; add dual-ev, dual-adaptive)."),
     adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world, r2r)."),
+    quiet: bool = QuietOpt,
 ) -> None:
     """The main job on the embedded default: build a small synthetic world, load the embedded SmolLM2 with
     the shipped adapter, run the ablation on a val_unseen slice and print the table."""
@@ -165,13 +244,18 @@ def demo_command(
     world = out / "world"
     run.data = world
     record_ablation(run, out / "ablation", names, {"modes": modes})  # `dvvln ablate --config` runs it again
-    if not (world / "manifest.json").is_file():
-        typer.echo(f"building a synthetic world (seed {seed}) in {world} ...")
-        build_world(world, seed, WorldConfig.tiny())
-    eval_data = run.load()
-    typer.echo(f"loading the embedded model with adapter {adapter!r} ...")
-    rows = ablate(run.backend(), eval_data, settings, out / "ablation", modes=names,
-                  progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
+    with running(out / "ablation", quiet, [out / "ablation" / mode for mode in names]) as job:
+        if not (world / "manifest.json").is_file():
+            job.report.status(f"building a synthetic world (seed {seed}) in {world} ...")
+            config = WorldConfig.tiny()
+            with job.report.task("world", config.houses + config.val_unseen_houses, unit="houses") as task:
+                build_world(world, seed, config, on_house=lambda done, total: task.advance())
+        job.report.status(loading_data(settings))
+        eval_data = run.load()
+        job.expect(eval_data.episodes)
+        job.report.status(loading_model(settings.backend))
+        rows = ablate(run.backend(), eval_data, settings, out / "ablation", modes=names,
+                      progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
     _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, "
                 f"K={settings.K} P={settings.P} R={settings.R}, seed {seed}")
     report = build_report(out / "ablation", title="dvvln demo")

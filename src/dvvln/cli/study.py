@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from dvvln.cli.common import Run, evaluation_options, fail, number_list
-from dvvln.cli.evaluate import OutOpt
+from dvvln.cli.evaluate import OutOpt, QuietOpt, loading_data, loading_model, running
 
 study_app = typer.Typer(help="Studies over many runs of one navigator.", no_args_is_help=True)
 
@@ -40,6 +40,7 @@ def verifiers_command(
     memo: bool = typer.Option(True, "--memo/--no-memo",
                               help="Share sampled requests across rows (OUT/requests.jsonl): a state reached by "
                                    "several rows is sampled once."),
+    quiet: bool = QuietOpt,
 ) -> None:
     """Greedy, vote, and tfv/mev/dual with controlled verifiers at each quality q, plus the model's own dual, on the
     same episodes and seed; writes OUT/study.json, OUT/study.md and OUT/study.png."""
@@ -60,20 +61,24 @@ def verifiers_command(
         rows = plan_study(settings, **plan)
     except ValueError as error:
         fail(error)
-    eval_data = run.load()
-    run.record(out, command_values=dict(qualities=qualities, selectors=selectors, model_selectors=model_selectors,
-                                        temperatures=temperatures, temperature_qualities=temperature_qualities,
-                                        per_sample=per_sample, memo=memo))
-    for row in rows:
-        run.record(out / row.folder, row.settings)
-    llm = run.backend()
 
     def progress(row, metrics):
         recall = (metrics.get("teacher") or {}).get("candidate_recall")
         typer.echo(f"{row.folder}: SR {metrics['SR']:.1f} SPL {metrics['SPL']:.1f} ({metrics['episodes']} episodes"
                    + (f", candidate recall {recall:.1f}%" if recall is not None else "") + ")")
 
-    result = study_verifiers(llm, eval_data, settings, out, memo=memo, progress=progress, **plan)
+    with running(out, quiet, [out / row.folder for row in rows]) as job:
+        job.report.status(loading_data(settings))
+        eval_data = run.load()
+        job.expect(eval_data.episodes)
+        run.record(out, command_values=dict(qualities=qualities, selectors=selectors, model_selectors=model_selectors,
+                                            temperatures=temperatures, temperature_qualities=temperature_qualities,
+                                            per_sample=per_sample, memo=memo))
+        for row in rows:
+            run.record(out / row.folder, row.settings)
+        job.report.status(loading_model(settings.backend))
+        llm = run.backend()
+        result = study_verifiers(llm, eval_data, settings, out, memo=memo, progress=progress, **plan)
     typer.echo(study_markdown(result))
     typer.echo(f"wrote {out / 'study.json'}, {out / 'study.md'} and {out / 'study.png'}")
 

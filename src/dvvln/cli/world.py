@@ -22,6 +22,7 @@ def build(
     val_unseen_houses: Optional[int] = typer.Option(None, "--val-unseen-houses", help="Held-out houses (val_unseen)."),
     noise: Optional[float] = typer.Option(None, "--noise", help="Captioner noise in [0, 1] (default 0.2)."),
     size: str = typer.Option("default", "--size", help="Preset: tiny (3 houses, ~1 s) or default (70 houses, <1 min)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr (errors and the summary still print)."),
 ) -> None:
     """Generate houses, captions, object boxes and R2R/REVERIE/RxR episodes, then write DIR/manifest.json."""
     from dvvln.world.build import WorldConfig, build_world, with_overrides
@@ -33,9 +34,13 @@ def build(
     except ValueError as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
+    from dvvln.cli.evaluate import running
+
     started = time.perf_counter()
     try:
-        manifest = build_world(out, seed, config)
+        with running(out, quiet, keeps=False) as job, \
+                job.report.task("world", config.houses + config.val_unseen_houses, unit="houses") as task:
+            manifest = build_world(out, seed, config, on_house=lambda done, total: task.advance())
     except (ValueError, FileExistsError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error

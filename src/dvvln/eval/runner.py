@@ -5,7 +5,8 @@ the backend in one call. Each finished episode is appended to ``results.jsonl`` 
 once (flushed and fsynced), so a killed run resumes without losing or repeating an
 episode; a torn last line is ignored. At the end ``submission.json`` (leaderboard
 format) and ``metrics.json`` (metrics with 95% intervals, counts, cost) are written
-atomically.
+atomically. :meth:`EvalRunner.run` reports its progress (episodes, decisions per
+second) to ``dvvln.eval.progress.current_reporter()``, silent unless a command set one.
 
 Each record carries the backend's ``numerics`` (e.g. ``cpu-avx512-bf16:float32+bf16-autocast``)
 when the backend reports one: greedy trajectories are the same run to run only on the
@@ -35,6 +36,7 @@ from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
 from dvvln.env.teacher import Teacher
 from dvvln.eval.ceiling import teacher_summary
+from dvvln.eval.progress import Reporter, current_reporter, resuming_message
 
 RESULTS = "results.jsonl"
 COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens",
@@ -85,9 +87,12 @@ class TracingAgent:
     teacher letters) and its share of the backend cost of every lock-step phase it took
     part in (a phase serves every active episode, so its cost is shared equally)."""
 
-    def __init__(self, navigator: Navigator, teacher: Teacher):
+    def __init__(self, navigator: Navigator, teacher: Teacher,
+                 on_decisions: Optional[Callable[[int], None]] = None):
         self.navigator = navigator
         self.teacher = teacher
+        #: called with the number of decisions after every lock-step phase (progress)
+        self.on_decisions = on_decisions
         self.name = navigator.name
         self.traces: list[list[dict]] = []
         self.costs: list[dict] = []
@@ -108,6 +113,8 @@ class TracingAgent:
             self.traces[index].append(decision.trace(context))
             for key, value in zip(COST_KEYS, share):
                 self.costs[index][key] += value
+        if self.on_decisions is not None:
+            self.on_decisions(len(decisions))
         return [decision.letter for decision in decisions]
 
 
@@ -229,6 +236,7 @@ class EvalRunner:
         on_episode: Optional[Callable[[dict], None]] = None,
         avoid_revisits: bool = False,
         verifiers: str = "model",
+        progress: Optional[Reporter] = None,
     ):
         self.episodes = list(episodes)
         self.graphs = graphs
@@ -245,6 +253,9 @@ class EvalRunner:
         self.teacher = Teacher(bbox)
         self.counts: Counter = Counter()
         self.seconds = 0.0
+        #: where run() reports (default: dvvln.eval.progress.current_reporter(), silent outside a job)
+        self.progress = progress
+        self.task = None
 
     @property
     def results_path(self) -> Path:
@@ -283,7 +294,7 @@ class EvalRunner:
         if callable(clear_prefix_cache):
             clear_prefix_cache()
         env = NavEnv(group, self.graphs, self.observer, avoid_revisits=self.avoid_revisits)
-        agent = TracingAgent(self.navigator, self.teacher)
+        agent = TracingAgent(self.navigator, self.teacher, on_decisions=self.task.count if self.task else None)
         finished = 0
 
         def write(index: int, state) -> None:
@@ -317,6 +328,8 @@ class EvalRunner:
         os.fsync(sink.fileno())
         self.counts["episodes"] += 1
         self.counts[f"ended_by_{state.ended_by}"] += 1
+        if self.task is not None:
+            self.task.advance()
         if self.on_episode is not None:
             self.on_episode(record)
 
@@ -370,5 +383,13 @@ class EvalRunner:
         current = getattr(self.navigator.backend, "numerics", None)
         if pending and resumed and current:
             warn_on_other_numerics(self.results_path, done.values(), {current}, stacklevel=3)
-        new = self.run_episodes(self.episodes, skip=done)
+        report = self.progress or current_reporter()
+        if resumed:
+            report.status(resuming_message(resumed, len(self.episodes), self.out_dir))
+        self.task = report.task(self.out_dir.name, len(self.episodes), resumed, rate_unit="decisions")
+        try:
+            new = self.run_episodes(self.episodes, skip=done)
+        finally:
+            self.task.close()
+            self.task = None
         return RunSummary(self.finalize(), new, resumed)

@@ -44,7 +44,7 @@ import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Optional, Sequence
+from typing import Callable, Iterable, Iterator, Optional, Sequence
 
 from dvvln.agent import prompts
 from dvvln.env.datasets import Episode
@@ -386,18 +386,21 @@ class LabelBuilder:
                     records.append(record)
         return records
 
-    def records(self, episodes: Iterable[Episode]) -> Iterator[dict]:
-        """All records, episode chunk by chunk (bounded memory on 14k-episode splits)."""
+    def records(self, episodes: Iterable[Episode],
+                on_episodes: Optional[Callable[[int], None]] = None) -> Iterator[dict]:
+        """All records, episode chunk by chunk (bounded memory on 14k-episode splits);
+        ``on_episodes(n)`` after each chunk's n episodes are labelled (progress)."""
         chunk: list[Episode] = []
         for episode in episodes:
             chunk.append(episode)
             if len(chunk) >= self.chunk_episodes:
-                yield from self._chunk_records(chunk)
+                yield from self._chunk_records(chunk, on_episodes)
                 chunk = []
         if chunk:
-            yield from self._chunk_records(chunk)
+            yield from self._chunk_records(chunk, on_episodes)
 
-    def _chunk_records(self, episodes: Sequence[Episode]) -> Iterator[dict]:
+    def _chunk_records(self, episodes: Sequence[Episode],
+                       on_episodes: Optional[Callable[[int], None]] = None) -> Iterator[dict]:
         steps = self.label_steps(episodes)
         out = []
         for step in steps:
@@ -406,6 +409,8 @@ class LabelBuilder:
             out.extend(self.verifier_records(steps))
         for record in out:
             self.stats.records[record["task"]] += 1
+        if on_episodes is not None:
+            on_episodes(len(episodes))
         yield from out
 
 

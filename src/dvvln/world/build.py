@@ -15,7 +15,7 @@ import shutil
 import string
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -180,8 +180,11 @@ def _swap_in(staging: Path, out_dir: Path) -> None:
         shutil.rmtree(trash)
 
 
-def build_world(out_dir: Path | str, seed: int, config: Optional[WorldConfig] = None) -> dict[str, Any]:
-    """Generate a world into out_dir (the real data layout) and return its manifest."""
+def build_world(out_dir: Path | str, seed: int, config: Optional[WorldConfig] = None,
+                on_house: Optional[Callable[[int, int], None]] = None) -> dict[str, Any]:
+    """Generate a world into out_dir (the real data layout) and return its manifest;
+    ``on_house(done, total)`` after each house is written (progress). Nothing replaces
+    out_dir until the whole world is written, so an interruption leaves it as it was."""
     config = config or WorldConfig.default()
     config.validate()
     seed = int(seed)
@@ -190,7 +193,7 @@ def build_world(out_dir: Path | str, seed: int, config: Optional[WorldConfig] = 
     out_dir = Path(out_dir)
     staging = _prepare_out(out_dir)
     try:
-        manifest = _build_into(staging, seed, config)
+        manifest = _build_into(staging, seed, config, on_house)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -198,7 +201,8 @@ def build_world(out_dir: Path | str, seed: int, config: Optional[WorldConfig] = 
     return manifest
 
 
-def _build_into(root: Path, seed: int, config: WorldConfig) -> dict[str, Any]:
+def _build_into(root: Path, seed: int, config: WorldConfig,
+                on_house: Optional[Callable[[int, int], None]] = None) -> dict[str, Any]:
     noise = NoiseModel(config.noise)
     n_houses = config.houses + config.val_unseen_houses
     scans = scan_ids(seed, n_houses)
@@ -305,6 +309,8 @@ def _build_into(root: Path, seed: int, config: WorldConfig) -> dict[str, Any]:
                 rxr[split].append(record)
                 meta["rxr"][str(record["instruction_id"])] = {"split": split, "scan": scan, "path_id": path_id,
                                                                "language": record["language"], **emeta}
+        if on_house is not None:
+            on_house(h + 1, n_houses)
 
     write_text(conn_dir / "scans.txt", "".join(f"{s}\n" for s in sorted(scans)))
     for split in SPLITS:
