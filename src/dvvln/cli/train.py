@@ -48,6 +48,8 @@ def labels(
     off_path: int = typer.Option(0, "--off-path", help="Seeded deviations from the reference path per episode: a wrong "
                                  "move, then teacher-labelled states (stop within 3 m, else a shortest-path move)."),
     off_path_follow: int = typer.Option(2, "--off-path-follow", help="Teacher-labelled states after each wrong move."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No status lines or progress on stderr (errors and the "
+                               "summary still print)."),
 ) -> None:
     """Build step-wise CoT labels (Prediction / View match / Action) along the reference
     paths and write training records {task, episode_id, step, prompt, target, ...}."""
@@ -60,30 +62,37 @@ def labels(
     from dvvln.train.labels import LabelBuilder, LabelConfig, write_jsonl
     from dvvln.train.matching import make_matcher
 
+    from dvvln.cli.evaluate import running
+
     root = data_root_or_exit(data)
     try:
-        config = LabelConfig(
-            tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
-            mev_entities=mev_entities, mev_mask=mev_mask, tfv_negative_pick=tfv_negative_pick,
-            in_context_example=in_context_example, seed=seed, off_path=off_path, off_path_follow=off_path_follow,
-        )
-        episodes = load_episodes(root, dataset, split, annotations)
-        if limit is not None:
-            episodes = episodes[:limit]
-        if extractor == "spacy":
-            entity_extractor = SpacyEntityExtractor()
-        elif extractor == "llm":
-            from dvvln.llm.hf import HFBackend
+        with running(out, quiet, keeps=False) as job:
+            config = LabelConfig(
+                tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
+                mev_entities=mev_entities, mev_mask=mev_mask, tfv_negative_pick=tfv_negative_pick,
+                in_context_example=in_context_example, seed=seed, off_path=off_path, off_path_follow=off_path_follow,
+            )
+            job.report.status(f"loading data: {dataset} {split}" + (f", first {limit} episodes" if limit else ""))
+            episodes = load_episodes(root, dataset, split, annotations)
+            if limit is not None:
+                episodes = episodes[:limit]
+            job.report.status(f"loading the {extractor} entity extractor and the {matcher} matcher")
+            if extractor == "spacy":
+                entity_extractor = SpacyEntityExtractor()
+            elif extractor == "llm":
+                from dvvln.llm.hf import HFBackend
 
-            entity_extractor = LLMEntityExtractor(HFBackend(llm_model), fallback=SpacyEntityExtractor())
-        else:
-            raise ValueError(f"unknown extractor {extractor!r}: expected spacy or llm")
-        builder = LabelBuilder(
-            GraphStore(layout.connectivity_dir(root)), ObservationBuilder(caption_source(root, captions), max_caption_words=caption_words or None,
-                                                                         order=option_order),
-            entity_extractor, make_matcher(matcher, clip_model, images), config,
-        )
-        count = write_jsonl(builder.records(episodes), out)
+                entity_extractor = LLMEntityExtractor(HFBackend(llm_model), fallback=SpacyEntityExtractor())
+            else:
+                raise ValueError(f"unknown extractor {extractor!r}: expected spacy or llm")
+            builder = LabelBuilder(
+                GraphStore(layout.connectivity_dir(root)),
+                ObservationBuilder(caption_source(root, captions), max_caption_words=caption_words or None,
+                                   order=option_order),
+                entity_extractor, make_matcher(matcher, clip_model, images), config,
+            )
+            with job.report.task("labels", len(episodes)) as task:
+                count = write_jsonl(builder.records(episodes, on_episodes=task.advance), out)
     except (DataFormatError, FileNotFoundError, ValueError, RuntimeError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from error
@@ -131,6 +140,13 @@ def train(
     packing: bool = typer.Option(False, "--packing/--no-packing",
                                  help="Shared-prefix packing: a step's records that share the navigation prompt (CoT, "
                                       "TFV) train as one row with the prompt once; the same loss (docs/training.md)."),
+    recipe: Optional[str] = typer.Option(
+        None, "--recipe", help="A named recipe (r2r-full: the one-call GPU run, docs/training.md) that fixes the method, "
+        "stages, learning rates, batching and packing and plans its steps to --budget-seconds; of the options above "
+        "only --train, --out, --model, --device, --limit, --threads and --progress apply."),
+    budget_seconds: Optional[float] = typer.Option(
+        None, "--budget-seconds", help="With --recipe: wall-clock seconds for the whole run, model loads included "
+        "(default: the recipe's, 480 for r2r-full)."),
 ) -> None:
     """Parameter-efficient training on CoT records: loss on target tokens only, AdamW with
     warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
@@ -138,6 +154,22 @@ def train(
     from dvvln.llm.hub import ModelLoadError
     from dvvln.train.config import TrainConfig, command_line
     from dvvln.train.trainer import train as run_train, train_both
+
+    if recipe is not None:
+        from dvvln.train.recipe import recipe_named, run_recipe
+
+        try:
+            results = run_recipe(recipe_named(recipe), train_file, out, device=device, model=model,
+                                 budget_seconds=budget_seconds, limit=limit, threads=threads, progress=progress,
+                                 log=typer.echo)
+        except (DataFormatError, ModelLoadError, FileNotFoundError, FileExistsError, ValueError) as error:
+            typer.echo(f"error: {error}", err=True)
+            raise typer.Exit(2) from error
+        typer.echo(f"adapter: {results[-1].adapter}")
+        return
+    if budget_seconds is not None:
+        typer.echo("error: --budget-seconds needs --recipe", err=True)
+        raise typer.Exit(2)
 
     if val_accuracy > 0 and val is not None:
         # refuse labels the accuracy report cannot read before training, not after

@@ -11,7 +11,9 @@ resumed run see exactly the same data order as an uninterrupted one.
 
 from __future__ import annotations
 
+import gzip
 import json
+import lzma
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,14 +71,24 @@ def records_option_order(records: Sequence[dict], source: Path | str) -> str:
     return found[0] if found else DEFAULT_OPTION_ORDER
 
 
+def open_text(path: Path):
+    """A text file, read through xz or gzip when its name ends in .xz or .gz."""
+    if path.suffix == ".xz":
+        return lzma.open(path, "rt", encoding="utf-8")
+    if path.suffix == ".gz":
+        return gzip.open(path, "rt", encoding="utf-8")
+    return path.open(encoding="utf-8")
+
+
 def read_records(path: Path | str, tasks: Optional[Iterable[str]] = None, limit: Optional[int] = None) -> list[dict]:
-    """Read training JSONL, validating each record; keep only the given tasks."""
+    """Read training JSONL (plain, .xz or .gz), validating each record; keep only the
+    given tasks."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"training file {path} does not exist")
     wanted = set(tasks) if tasks is not None else None
     records: list[dict] = []
-    with path.open(encoding="utf-8") as handle:
+    with open_text(path) as handle:
         for line_no, line in enumerate(handle, start=1):
             if not line.strip():
                 continue

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
@@ -30,6 +30,7 @@ from dvvln.llm import lora, normbias
 from dvvln.llm.adapters import read_adapter_config
 from dvvln.llm.loading import load_causal_lm
 from dvvln.train.adapter import adapter_meta, save_adapter
+from dvvln.train.budget import StepBudget, time_micro_batches
 from dvvln.train.checkpoint import (
     FINAL_ADAPTER,
     data_hash_for,
@@ -142,9 +143,13 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] = print,
     stop_after: Optional[int] = None,
+    budget: Optional[StepBudget] = None,
 ) -> TrainResult:
     """Run (or resume) one training stage. ``stop_after`` abandons the run after that
-    step without checkpointing it, as a crash would (used by tests)."""
+    step without checkpointing it, as a crash would (used by tests). With ``budget``
+    (train.budget) the step count is planned from the measured time of a step so that
+    the run ends by the budget's deadline; the count is written into train_config.json
+    and the adapter, and ``--steps N`` reproduces it."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads:
@@ -175,9 +180,25 @@ def train(
             f"{sum(len(u) for u in units):,} tokens instead of {sum(len(e) for e in examples):,}")
     mask_kind = mask_kind_for(model)
     decoder, head = model_parts(model)  # for packed rows
+
+    def micro_loss(batch: Sequence[int]) -> tuple[torch.Tensor, int]:
+        chosen = [units[i] for i in batch]
+        if config.packing:
+            loss_sum, _ = packed_loss_sum(model, collate_packed(chosen, pad_id, mask_kind), decoder, head,
+                                          autocast_context(config.autocast, config.device), config.device)
+        else:
+            loss_sum, _ = target_loss_sum(model, collate(chosen, pad_id), config.autocast, config.device)
+        return loss_sum, sum(len(u) for u in chosen)
+
     lengths = [len(u) for u in units]
     schedule = _MicroBatches(lengths, config)
     micro_per_epoch = schedule.per_epoch
+    if budget is not None and not config.resume:
+        # time a few real micro-batches (gradients dropped, no optimizer step: the
+        # weights are untouched), then fix the step count the time left allows
+        seconds_per_micro, tokens_per_micro = time_micro_batches(micro_loss, schedule, model, budget.probe, config.device)
+        config = replace(config, steps=budget.plan(seconds_per_micro * config.grad_accum, micro_per_epoch,
+                                                   config.grad_accum, tokens_per_micro / seconds_per_micro, log))
     total_steps = total_steps_for(config, micro_per_epoch)
     optimizer = make_optimizer(model, config)
     scheduler = make_lr_scheduler(optimizer, config, total_steps)
@@ -206,15 +227,10 @@ def train(
             step_loss = 0.0
             step_tokens = 0
             for batch in window:
-                chosen = [units[i] for i in batch]
-                if config.packing:
-                    loss_sum, _ = packed_loss_sum(model, collate_packed(chosen, pad_id, mask_kind), decoder, head,
-                                                  autocast_context(config.autocast, config.device), config.device)
-                else:
-                    loss_sum, _ = target_loss_sum(model, collate(chosen, pad_id), config.autocast, config.device)
+                loss_sum, tokens = micro_loss(batch)
                 (loss_sum / target_tokens).backward()
                 step_loss += float(loss_sum.detach())
-                step_tokens += sum(len(e) for e in chosen)
+                step_tokens += tokens
             if config.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(
                     [p for p in model.parameters() if p.requires_grad], config.max_grad_norm
