@@ -278,3 +278,67 @@ _PUNCT = re.compile(r"[^\w\s]")
 def normalize_entity(text: str) -> str:
     """Normalized form for MEV exact match: lowercase, no punctuation, single spaces."""
     return " ".join(_PUNCT.sub(" ", text.lower()).split())
+
+
+# -- the same prompts as chat messages ---------------------------------------------------------
+
+OUTPUT_CUE = "Output:"
+MEV_CUE = "Masked entity:"
+_EXAMPLE_INPUT, _EXAMPLE_OUTPUT = IN_CONTEXT_EXAMPLE.split("\n")
+_SYSTEM_LINES = frozenset([*_TASK_LINES.values(), MEV_TASK_LINE])
+
+
+def _message(role: str, content: str) -> dict:
+    return {"role": role, "content": content}
+
+
+def chat_messages(prompt: str) -> list[dict]:
+    """A prompt of this module as chat messages, with the same content.
+
+    The task line is the system message; the in-context example, when the prompt has
+    it, a user/assistant pair; the step's input the user message. A TFV prompt goes on
+    with the candidate as the assistant's answer and the question as a user message;
+    an MEV prompt's user message is its input and the candidate action. The final cue
+    (``Output:``, ``Masked entity:``) is where the assistant's turn starts, so it is
+    not sent. Any other text is one user message. :func:`prompt_from_messages` is the
+    inverse: ``prompt_from_messages(chat_messages(p)) == p``.
+    """
+    lines = prompt.split("\n")
+    fallback = [_message("user", prompt)]
+    if len(lines) < 3 or lines[0] not in _SYSTEM_LINES:
+        return fallback
+    messages = [_message("system", lines[0])]
+    rest = lines[1:]
+    if rest[:2] == [_EXAMPLE_INPUT, _EXAMPLE_OUTPUT]:
+        messages += [_message("user", _EXAMPLE_INPUT),
+                     _message("assistant", _EXAMPLE_OUTPUT[len(OUTPUT_CUE):].strip())]
+        rest = rest[2:]
+    if not rest or not rest[0].startswith("Input: "):
+        return fallback
+    step, tail = rest[0], rest[1:]
+    if lines[0] == MEV_TASK_LINE:
+        if len(tail) != 2 or not tail[0].startswith(MEV_ACTION_PREFIX) or tail[1] != MEV_CUE:
+            return fallback
+        return messages + [_message("user", f"{step}\n{tail[0]}")]
+    if tail == [OUTPUT_CUE]:
+        return messages + [_message("user", step)]
+    if len(tail) == 2 and tail[0].startswith(OUTPUT_CUE + " ") and tail[1] == TFV_QUESTION:
+        candidate = tail[0][len(OUTPUT_CUE) + 1:]
+        return messages + [_message("user", step), _message("assistant", candidate), _message("user", TFV_QUESTION)]
+    return fallback
+
+
+def prompt_from_messages(messages: Sequence[dict]) -> str:
+    """The completion prompt of :func:`chat_messages`' messages (its inverse)."""
+    if len(messages) == 1 and messages[0]["role"] == "user":
+        return messages[0]["content"]
+    system, turns = messages[0]["content"], list(messages[1:])
+    lines = [system]
+    while len(turns) >= 2 and turns[1]["role"] == "assistant":
+        lines += [turns[0]["content"], f"{OUTPUT_CUE} {turns[1]['content']}"]
+        turns = turns[2:]
+    if len(turns) == 1 and turns[0]["content"] == TFV_QUESTION:
+        return "\n".join(lines + [TFV_QUESTION])
+    if len(turns) != 1 or turns[0]["role"] != "user":
+        raise ValueError("not the messages of a navigation, TFV or MEV prompt")
+    return "\n".join(lines + [turns[0]["content"], MEV_CUE if system == MEV_TASK_LINE else OUTPUT_CUE])

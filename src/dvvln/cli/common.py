@@ -138,7 +138,7 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("captions", str, "--captions", "Caption layout.", metavar=choices(CAPTION_LAYOUTS)),
     _shared("caption_words", int, "--caption-words",
             "Cut option captions to N words (0 = whole); match the adapter's training labels."),
-    _shared("batch_episodes", Optional[int], "--batch-episodes", "Episodes advanced in lock step (default: all)."),
+    _shared("batch_episodes", Optional[int], "--batch-episodes", "Episodes advanced in lock step; each finished one is saved at once (default 8; another size can flip rare samples, docs/scaling.md)."),
     _shared("entities", str, "--entities",
             "Entity extractor for MEV: lexical, spacy (noun chunks) or llm (the backend, prompted).",
             metavar=choices(ENTITY_EXTRACTORS)),
@@ -163,7 +163,8 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
             "or per-sample (every sample, the paper's argmax over k).", metavar=choices(CANDIDATE_RULES)),
     # backend
     _shared("backend", str, "--backend", "hf (local transformers), vllm (in-process vLLM: pip install 'dvvln[vllm]') or "
-            "openai (any OpenAI-compatible server, e.g. vllm serve).", key="backend.kind",
+            "openai (any OpenAI-compatible /v1/completions server, e.g. vllm serve) or openai-chat (any "
+            "/v1/chat/completions server).", key="backend.kind",
             metavar=choices(BACKEND_KINDS)),
     _shared("model", Optional[str], "--model", "Model directory or GGUF file (default: the embedded "
             "SmolLM2-135M); the model name for --backend openai.", key="backend.model"),
@@ -173,6 +174,12 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("base_url", Optional[str], "--base-url", "Server URL for --backend openai, e.g. "
             "http://127.0.0.1:8000/v1 (its API key only from $DVVLN_API_KEY or $OPENAI_API_KEY).",
             key="backend.base_url"),
+    _shared("api_key_env", Optional[str], "--api-key-env", "Environment variable holding the server's API key "
+            "(default: $DVVLN_API_KEY, else $OPENAI_API_KEY).", key="backend.api_key_env", metavar="VAR"),
+    _shared("cache", Optional[str], "--cache", "openai-chat: request cache folder (default: .dvvln-cache beside "
+            "the run folder); a rerun sends no request it already paid for.", key="backend.cache", metavar="DIR"),
+    _shared("use_cache", bool, "--use-cache/--no-cache", "openai-chat: read and write the request cache.",
+            key="backend.use_cache"),
     _shared("threads", Optional[int], "--threads", "CPU threads for the local backend.", key="backend.threads"),
     _shared("autocast", str, "--autocast", "hf backend: bf16 autocast over fp32 weights, auto (on CPUs with "
             "native bf16), on or off; results differ between the two (metrics.json records the numerics).",
@@ -184,7 +191,7 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
 SHARED_NAMES = tuple(o.name for o in SHARED_OPTIONS)
 CONFIG_HELP = ("TOML file whose values are the defaults of this command's options (options given here override "
                "them): EvalSettings fields at the top (K = 4, selector = \"dual\", data = \"...\"), a table named "
-               "backend (kind, model, adapter, base_url, threads, autocast, device, dtype) and one named after the "
+               "backend (kind, model, adapter, base_url, threads, autocast, device, dtype, cache, use_cache, api_key_env) and one named after the "
                "command (eval, ablate, sweep, study-verifiers) for its own options; a run's OUT/config.toml is one.")
 
 
@@ -213,6 +220,8 @@ class Run:
     root: Optional[Path] = None
     #: the parameters given on the command line (or the environment), by name
     given: frozenset = frozenset()
+    #: the command's run folder (--out), when it has one
+    out: Optional[Path] = None
 
     def derive(self, **changes) -> EvalSettings:
         """The settings with ``changes`` (e.g. one ablation mode), validated."""
@@ -243,12 +252,15 @@ class Run:
 
     def backend(self):
         """The backend of the settings (loaded now), or a clean exit."""
-        from dvvln.eval.setup import build_backend
+        from dvvln.eval.setup import build_backend, check_backend_supports
+        from dvvln.llm.openai_compat import BackendError
 
         try:
-            return build_backend(self.settings.backend)
-        except (FileNotFoundError, ValueError, ImportError) as error:
+            backend = build_backend(self.settings.backend)
+            check_backend_supports(backend, self.settings)
+        except (FileNotFoundError, ValueError, ImportError, BackendError) as error:
             fail(error)
+        return backend
 
 
 #: where a parameter's value came from (click's Context.get_parameter_source), when it was given
@@ -307,7 +319,20 @@ def resolve_run(ctx: typer.Context, command: Optional[str], shared: Mapping[str,
         if file is not None and _valid(cli):
             fail(f"{file.path}: {error}")  # the file's values are at fault
         fail(error)
-    return Run(command, settings, data, config, given=frozenset(name for name in ctx.params if _given(ctx, name)))
+    out = own.get("out")
+    settings = with_default_cache(settings, Path(out) if out is not None else None)
+    return Run(command, settings, data, config, given=frozenset(name for name in ctx.params if _given(ctx, name)),
+               out=Path(out) if out is not None else None)
+
+
+def with_default_cache(settings: EvalSettings, out: Optional[Path]) -> EvalSettings:
+    """An openai-chat run's request cache: the folder given, else ``.dvvln-cache`` beside
+    the run folder ``out`` (shared by the runs there), else none."""
+    spec = settings.backend
+    if spec.kind != "openai-chat" or not spec.use_cache or spec.cache is not None or out is None:
+        return settings
+    folder = Path(out).expanduser().resolve().parent / ".dvvln-cache"
+    return dataclasses.replace(settings, backend=dataclasses.replace(spec, cache=str(folder)))
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:

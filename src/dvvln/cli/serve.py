@@ -1,4 +1,4 @@
-"""`dvvln serve`: an OpenAI-compatible completions server over a local model."""
+"""`dvvln serve`: an OpenAI-compatible completions and chat server over a local model."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def serve(
     ),
     verbose: bool = typer.Option(False, "--verbose", help="Log every request."),
 ) -> None:
-    """Serve /v1/completions and /v1/models (OpenAI-compatible) over a local model."""
+    """Serve /v1/completions, /v1/chat/completions and /v1/models (OpenAI-compatible) over a local model."""
     from dvvln.cli.model import parse_autocast
     from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.hf import HFBackend

@@ -16,7 +16,7 @@ from dvvln.agent.navigator import CANDIDATE_RULES, Navigator, NavigatorConfig
 from dvvln.agent.oracle import verifier_label
 from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
-from dvvln.agent.verification import SALIENCE_RULES, TrueFalseVerifier
+from dvvln.agent.verification import SALIENCE_RULES, MaskedEntityVerifier, TrueFalseVerifier
 from dvvln.env import data_root as layout
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, Episode, annotation_file, load_episodes
@@ -68,7 +68,8 @@ def resolve_adapter(name_or_path: Optional[str]) -> Optional[Path]:
 
 
 ENTITY_EXTRACTORS = ("lexical", "spacy", "llm")
-BACKEND_KINDS = ("hf", "vllm", "openai")
+BACKEND_KINDS = ("hf", "vllm", "openai", "openai-chat")
+HTTP_KINDS = ("openai", "openai-chat")
 AUTOCAST_MODES = {"auto": "auto", "on": True, "off": False}
 #: the hf backend's weights (llm.hub) and devices (torch's names)
 HF_DTYPES = ("auto", "fp32", "bf16", "fp16", "float32", "bfloat16", "float16")
@@ -129,8 +130,10 @@ def _check_fields(obj, prefix: str = "") -> None:
 class BackendSpec:
     """Which LLM backend a run uses and how it is built (:func:`build_backend`):
     ``hf`` (local transformers, default the embedded SmolLM2), ``vllm`` (in-process
-    vLLM, optional extra) or ``openai`` (any OpenAI-compatible server). It holds no
-    secret: the openai backend reads its key from $DVVLN_API_KEY or $OPENAI_API_KEY."""
+    vLLM, optional extra), ``openai`` (any OpenAI-compatible ``/v1/completions``
+    server) or ``openai-chat`` (any ``/v1/chat/completions`` server). It holds no
+    secret: the HTTP backends read their key from the variable ``api_key_env`` names,
+    else $DVVLN_API_KEY or $OPENAI_API_KEY."""
 
     kind: str = "hf"
     #: model directory or GGUF file (None: the embedded model); the served model id for openai
@@ -147,6 +150,12 @@ class BackendSpec:
     dtype: str = "auto"
     #: further keyword arguments of the backend class (Python API, e.g. vLLM's max_model_len)
     options: dict = field(default_factory=dict)
+    #: openai-chat: the request cache folder (llm.request_cache; None: none, or from the
+    #: command line the folder .dvvln-cache beside the run folder) and whether to use it
+    cache: Optional[str] = None
+    use_cache: bool = True
+    #: openai and openai-chat: the environment variable holding the API key (its name, never the key)
+    api_key_env: Optional[str] = None
 
     def __post_init__(self) -> None:
         if self.adapter is None or self.adapter == "":
@@ -169,8 +178,14 @@ class BackendSpec:
             raise ValueError(f"unknown device {self.device!r}: use auto, cpu, cuda, cuda:N or mps")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
-        if self.kind == "openai" and not self.base_url:
-            raise ValueError("the openai backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
+        if self.kind in HTTP_KINDS and not self.base_url:
+            raise ValueError(f"the {self.kind} backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
+        if self.api_key_env is not None and self.kind not in HTTP_KINDS:
+            raise ValueError(f"--api-key-env applies to --backend openai or openai-chat, not {self.kind}")
+        if self.api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.api_key_env):
+            raise ValueError("--api-key-env takes the name of an environment variable (e.g. OPENAI_API_KEY)")
+        if self.cache is not None and self.kind != "openai-chat":
+            raise ValueError(f"--cache applies to --backend openai-chat, not {self.kind}")
         for key in self.options:
             if not isinstance(key, str):
                 raise ValueError(f"backend.options: keys must be strings, got {key!r}")
@@ -183,9 +198,11 @@ class BackendSpec:
     @classmethod
     def of(cls, kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
            base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> "BackendSpec":
-        """From keyword arguments: ``autocast``, ``device`` and ``dtype`` among ``options``
-        fill the spec's fields, the rest go to the backend class."""
-        typed = {name: options.pop(name) for name in ("autocast", "device", "dtype") if name in options}
+        """From keyword arguments: ``autocast``, ``device``, ``dtype``, ``cache``, ``use_cache``
+        and ``api_key_env`` among ``options`` fill the spec's fields, the rest go to the
+        backend class."""
+        typed = {name: options.pop(name) for name in ("autocast", "device", "dtype", "cache", "use_cache",
+                                                      "api_key_env") if name in options}
         return cls(kind, model, adapter, base_url, threads, options=options, **typed)
 
     @classmethod
@@ -376,7 +393,24 @@ def option_order_for(backend: LLMBackend, settings: EvalSettings) -> Optional[st
     return _option_order_of(getattr(backend, "adapter_config", None))
 
 
+def check_backend_supports(backend: LLMBackend, settings: EvalSettings) -> None:
+    """Fail before any episode when the selector's expected scores need what the
+    backend cannot give (e.g. dual-ev over a chat server); a ValueError naming both."""
+    require = getattr(backend, "require_scores", None)
+    if not callable(require):
+        return
+    selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R, tfv=settings.tfv,
+                             mev=settings.mev)
+    expected = [v for v in selector.verifiers if getattr(v, "expected", False)]
+    if expected:
+        try:
+            require(settings.selector, continuations=any(isinstance(v, MaskedEntityVerifier) for v in expected))
+        except RuntimeError as error:
+            raise ValueError(str(error)) from None
+
+
 def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optional[EntityExtractor] = None) -> Navigator:
+    check_backend_supports(backend, settings)
     selector = make_selector(settings.selector, K=settings.K, P=settings.P, R=settings.R,
                              temperature=settings.temperature, verify_temperature=settings.verify_temperature,
                              salience=settings.mev_salience, tfv=settings.tfv, mev=settings.mev)
@@ -394,8 +428,8 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
 
 
 def build_backend(spec: BackendSpec) -> LLMBackend:
-    """The backend a spec names. With ``openai`` an adapter names what the server serves
-    merged: only its prompt settings are used."""
+    """The backend a spec names. With ``openai`` or ``openai-chat`` an adapter names what
+    the server serves merged: only its prompt settings are used."""
     adapter_path = resolve_adapter(spec.adapter)
     options = spec.backend_kwargs()
     if spec.kind == "hf":
@@ -406,7 +440,14 @@ def build_backend(spec: BackendSpec) -> LLMBackend:
         from dvvln.llm.openai_compat import OpenAICompatBackend
 
         return OpenAICompatBackend(base_url=spec.base_url, model=spec.model or "default", adapter=adapter_path,
-                                   **options)
+                                   api_key_env=spec.api_key_env, **options)
+    if spec.kind == "openai-chat":
+        from dvvln.agent.prompts import chat_messages
+        from dvvln.llm.openai_chat import OpenAIChatBackend
+
+        return OpenAIChatBackend(base_url=spec.base_url, model=spec.model or "default", messages=chat_messages,
+                                 api_key_env=spec.api_key_env, cache=spec.cache if spec.use_cache else None,
+                                 adapter=adapter_path, **options)
     from dvvln.llm.vllm_backend import VLLMBackend
 
     return VLLMBackend(spec.model if (spec.model or adapter_path) else "embedded", adapter=adapter_path, **options)

@@ -2,9 +2,10 @@
 SGLang, llama.cpp server, ``dvvln serve``).
 
 Prompts go out in chunks of ``prompts_per_request`` (the server batches each
-chunk), up to ``concurrency`` requests in flight. Transient failures (connection
-errors, timeouts, 429 and 5xx) are retried with exponential backoff, honouring
-``Retry-After``; other errors are raised with the server's message. Scoring
+chunk), up to ``concurrency`` requests in flight. :class:`JSONClient` holds what
+every HTTP backend shares (the chat backend, :mod:`dvvln.llm.openai_chat`, too):
+retries with exponential backoff and seeded jitter, ``Retry-After``, a timeout per
+request, the API key from the environment, masked in every error. Scoring
 uses ``echo`` + ``logprobs`` with ``max_tokens=0``: the server returns the
 log-probability of every prompt token and the continuation's tokens are summed.
 """
@@ -12,6 +13,7 @@ log-probability of every prompt token and the continuation's tokens are summed.
 from __future__ import annotations
 
 import os
+import random
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -29,14 +31,123 @@ MAX_STOP_STRINGS = 4  # the OpenAI API limit; longer lists are applied client-si
 
 
 class BackendError(RuntimeError):
-    """The server refused a request or kept failing after all retries."""
+    """The server refused a request, kept failing after all retries, or answered
+    outside the protocol."""
+
+
+def api_key_from_env(variable: Optional[str] = None) -> Optional[str]:
+    """The API key: from the environment variable ``variable`` when named (an error,
+    naming the variable only, when it is unset), else $DVVLN_API_KEY, else
+    $OPENAI_API_KEY, else none. Keys are read from the environment only."""
+    if variable:
+        key = os.environ.get(variable)
+        if not key:
+            raise BackendError(f"environment variable {variable} (the API key) is empty or unset")
+        return key
+    return next((os.environ[v] for v in API_KEY_VARS if os.environ.get(v)), None)
+
+
+class JSONClient:
+    """JSON over HTTP with the retry rules of every OpenAI-compatible backend.
+
+    Transient failures (connection errors, timeouts, 429 and 5xx) are retried with
+    exponential backoff and seeded jitter (a delay in [half, all] of
+    ``backoff * 2**attempt``, capped at ``max_backoff``), honouring ``Retry-After``;
+    other errors are raised with the server's message. ``timeout`` bounds each
+    request. The key goes in the Authorization header only and is masked in every
+    message this client raises.
+    """
+
+    def __init__(self, base_url: str, api_key: Optional[str] = None, concurrency: int = 4, timeout: float = 120.0,
+                 max_retries: int = 6, backoff: float = 0.5, max_backoff: float = 30.0, jitter_seed: int = 0,
+                 transport: Optional[httpx.BaseTransport] = None) -> None:
+        if concurrency < 1:
+            raise ValueError("concurrency must be >= 1")
+        if max_retries < 0 or backoff < 0:
+            raise ValueError("max_retries and backoff must be >= 0")
+        if not timeout > 0:
+            raise ValueError(f"timeout must be > 0 seconds, got {timeout}")
+        self.base_url = base_url.rstrip("/")
+        if not self.base_url.endswith("/v1"):
+            self.base_url += "/v1"
+        self._key = api_key
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._client = httpx.Client(
+            headers=headers,
+            timeout=httpx.Timeout(timeout, connect=min(timeout, 10.0)),
+            transport=transport,
+            limits=httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency),
+        )
+        self.max_retries = max_retries
+        self.backoff = backoff
+        self.max_backoff = max_backoff
+        self.retries = 0
+        self._jitter = random.Random(jitter_seed)
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        self._client.close()
+
+    def redact(self, text: str) -> str:
+        """``text`` with the API key masked (servers may echo it in their errors)."""
+        return text.replace(self._key, "***") if self._key else text
+
+    def delay(self, attempt: int, response: Optional[httpx.Response]) -> float:
+        if response is not None:
+            header = response.headers.get("Retry-After")
+            if header:
+                try:
+                    return min(self.max_backoff, max(0.0, float(header)))
+                except ValueError:
+                    pass
+        with self._lock:
+            share = 0.5 + 0.5 * self._jitter.random()
+        return min(self.max_backoff, self.backoff * (2**attempt)) * share
+
+    def request(self, method: str, path: str, payload: Optional[dict] = None) -> dict[str, Any]:
+        """The JSON object the server answers, after retries; BackendError otherwise."""
+        url = f"{self.base_url}{path}"
+        last_error = ""
+        for attempt in range(self.max_retries + 1):
+            response = None
+            try:
+                response = self._client.request(method, url, json=payload)
+            except httpx.TransportError as error:
+                last_error = f"{type(error).__name__}: {error}"
+            else:
+                if response.status_code < 400:
+                    try:
+                        body = response.json()
+                    except ValueError as error:
+                        raise BackendError(f"{method} {url}: response is not JSON ({error})") from None
+                    if not isinstance(body, dict):
+                        raise BackendError(f"{method} {url}: response is not a JSON object: {body!r:.200}")
+                    return body
+                message = self.redact(error_message(response))
+                if response.status_code not in RETRY_STATUS:
+                    raise BackendError(f"{method} {url}: HTTP {response.status_code}: {message}")
+                last_error = f"HTTP {response.status_code}: {message}"
+            if attempt == self.max_retries:
+                break
+            with self._lock:
+                self.retries += 1
+            time.sleep(self.delay(attempt, response))
+        raise BackendError(self.redact(f"{method} {url}: gave up after {self.max_retries + 1} attempts ({last_error})"))
+
+    def first_model(self) -> str:
+        """The first model id ``/v1/models`` lists."""
+        data = self.request("GET", "/models").get("data") or []
+        if not isinstance(data, list) or not data or not isinstance(data[0], dict) or "id" not in data[0]:
+            raise BackendError(f"GET {self.base_url}/models: no models listed (field 'data')")
+        return str(data[0]["id"])
 
 
 class OpenAICompatBackend(UsageAccounting):
     """LLMBackend over HTTP.
 
     ``model``: the served model id; "default" asks ``/v1/models`` for the first.
-    ``api_key``: else $DVVLN_API_KEY, else $OPENAI_API_KEY, else none.
+    ``api_key``: else the variable ``api_key_env`` names, else $DVVLN_API_KEY, else
+    $OPENAI_API_KEY, else none.
     """
 
     def __init__(
@@ -54,36 +165,21 @@ class OpenAICompatBackend(UsageAccounting):
         transport: Optional[httpx.BaseTransport] = None,
         name: Optional[str] = None,
         adapter: Optional[str | os.PathLike] = None,
+        api_key_env: Optional[str] = None,
+        jitter_seed: int = 0,
     ) -> None:
         if concurrency < 1 or prompts_per_request < 1:
             raise ValueError("concurrency and prompts_per_request must be >= 1")
-        if max_retries < 0 or backoff < 0:
-            raise ValueError("max_retries and backoff must be >= 0")
-        self.base_url = base_url.rstrip("/")
-        if not self.base_url.endswith("/v1"):
-            self.base_url += "/v1"
-        key = api_key
-        if key is None:
-            key = next((os.environ[v] for v in API_KEY_VARS if os.environ.get(v)), None)
-        headers = {"Authorization": f"Bearer {key}"} if key else {}
-        self._client = httpx.Client(
-            headers=headers,
-            timeout=httpx.Timeout(timeout, connect=min(timeout, 10.0)),
-            transport=transport,
-            limits=httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency),
-        )
+        self.http = JSONClient(base_url, api_key if api_key is not None else api_key_from_env(api_key_env),
+                               concurrency, timeout, max_retries, backoff, max_backoff, jitter_seed, transport)
+        self.base_url = self.http.base_url
         self.concurrency = concurrency
         self.prompts_per_request = prompts_per_request
-        self.max_retries = max_retries
-        self.backoff = backoff
-        self.max_backoff = max_backoff
         self.score_max_tokens = score_max_tokens
         self._model = None if model in (None, "", "default") else model
         self.name = name or f"openai:{self._model or 'default'}@{self.base_url}"
         self.usage = TokenUsage()
         self.last_usage = TokenUsage()
-        self.retries = 0
-        self._lock = threading.Lock()
         # The server holds the weights (e.g. `dvvln model merge` of this adapter); the
         # adapter's config still says how that model was trained to be prompted.
         self.adapter = str(adapter) if adapter is not None else None
@@ -95,8 +191,12 @@ class OpenAICompatBackend(UsageAccounting):
 
     # ------------------------------------------------------------------ http
 
+    @property
+    def retries(self) -> int:
+        return self.http.retries
+
     def close(self) -> None:
-        self._client.close()
+        self.http.close()
 
     def __enter__(self) -> "OpenAICompatBackend":
         return self
@@ -104,50 +204,14 @@ class OpenAICompatBackend(UsageAccounting):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _delay(self, attempt: int, response: Optional[httpx.Response]) -> float:
-        if response is not None:
-            header = response.headers.get("Retry-After")
-            if header:
-                try:
-                    return min(self.max_backoff, max(0.0, float(header)))
-                except ValueError:
-                    pass
-        return min(self.max_backoff, self.backoff * (2**attempt))
-
     def _request(self, method: str, path: str, payload: Optional[dict] = None) -> dict[str, Any]:
-        url = f"{self.base_url}{path}"
-        last_error = ""
-        for attempt in range(self.max_retries + 1):
-            response = None
-            try:
-                response = self._client.request(method, url, json=payload)
-            except httpx.TransportError as error:
-                last_error = f"{type(error).__name__}: {error}"
-            else:
-                if response.status_code < 400:
-                    try:
-                        return response.json()
-                    except ValueError as error:
-                        raise BackendError(f"{method} {url}: response is not JSON ({error})") from error
-                message = _error_message(response)
-                if response.status_code not in RETRY_STATUS:
-                    raise BackendError(f"{method} {url}: HTTP {response.status_code}: {message}")
-                last_error = f"HTTP {response.status_code}: {message}"
-            if attempt == self.max_retries:
-                break
-            with self._lock:
-                self.retries += 1
-            time.sleep(self._delay(attempt, response))
-        raise BackendError(f"{method} {url}: gave up after {self.max_retries + 1} attempts ({last_error})")
+        return self.http.request(method, path, payload)
 
     @property
     def model(self) -> str:
         """The served model id (asked from /v1/models once when not given)."""
         if self._model is None:
-            data = self._request("GET", "/models").get("data") or []
-            if not data or "id" not in data[0]:
-                raise BackendError(f"GET {self.base_url}/models: no models listed")
-            self._model = str(data[0]["id"])
+            self._model = self.http.first_model()
         return self._model
 
     def _map_chunks(self, function, chunks: list) -> list:
@@ -265,7 +329,7 @@ class OpenAICompatBackend(UsageAccounting):
         return normalize_logprobs(self.score([prompt] * len(options), list(options)))
 
 
-def _error_message(response: httpx.Response) -> str:
+def error_message(response: httpx.Response) -> str:
     try:
         body = response.json()
     except ValueError:

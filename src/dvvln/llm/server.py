@@ -1,8 +1,9 @@
 """A small OpenAI-compatible HTTP server over any local backend (``dvvln serve``).
 
 Endpoints: ``GET /v1/models``, ``POST /v1/completions`` (prompt string or list,
-n, temperature, top_p, max_tokens, stop, seed, echo + logprobs for scoring) and
-``GET /health``. It lets one machine hold the model while several evaluation
+n, temperature, top_p, max_tokens, stop, seed, echo + logprobs for scoring),
+``POST /v1/chat/completions`` (messages under the model's chat template, n, seed,
+logprobs + top_logprobs; :mod:`dvvln.llm.chat_service`) and ``GET /health``. It lets one machine hold the model while several evaluation
 workers (or Ray shards) share it, with the same wire format as vLLM or llama.cpp
 servers. Standard library only; one model call at a time (a lock), each call
 batched over the request's prompts.
@@ -30,7 +31,8 @@ class RequestError(ValueError):
     """A bad request: answered with 400 and the message."""
 
 
-def _number(body: dict, key: str, default, kind, low=None, high=None):
+def request_number(body: dict, key: str, default, kind, low=None, high=None):
+    """Field ``key`` of a request body as ``kind`` (int or float) within bounds, or a RequestError naming it."""
     value = body.get(key, default)
     if value is None:
         value = default
@@ -77,13 +79,13 @@ class CompletionService:
         prompts = [prompt] if isinstance(prompt, str) else prompt
         if not isinstance(prompts, list) or not prompts or not all(isinstance(p, str) for p in prompts):
             raise RequestError("field 'prompt' must be a string or a non-empty list of strings")
-        n = _number(body, "n", 1, int, 1, self.max_n)
-        temperature = _number(body, "temperature", 1.0, float, 0.0, 100.0)
-        top_p = _number(body, "top_p", 1.0, float, 0.0, 1.0)
+        n = request_number(body, "n", 1, int, 1, self.max_n)
+        temperature = request_number(body, "temperature", 1.0, float, 0.0, 100.0)
+        top_p = request_number(body, "top_p", 1.0, float, 0.0, 1.0)
         if top_p == 0:
             raise RequestError("field 'top_p' must be > 0")
-        max_tokens = _number(body, "max_tokens", 16, int, 0, self.max_tokens_limit)
-        seed = _number(body, "seed", 0, int)
+        max_tokens = request_number(body, "max_tokens", 16, int, 0, self.max_tokens_limit)
+        seed = request_number(body, "seed", 0, int)
         stop = body.get("stop")
         if stop is not None and not isinstance(stop, str) and not (
             isinstance(stop, list) and all(isinstance(s, str) for s in stop)
@@ -92,7 +94,7 @@ class CompletionService:
         echo = bool(body.get("echo", False))
         logprobs = body.get("logprobs")
         if logprobs is not None:
-            logprobs = _number(body, "logprobs", 0, int, 0, 5)
+            logprobs = request_number(body, "logprobs", 0, int, 0, 5)
         if echo and max_tokens > 0:
             raise RequestError("echo is supported for scoring only: send max_tokens=0 with echo=true")
         if not echo and logprobs is not None:
@@ -101,6 +103,12 @@ class CompletionService:
             if echo:
                 return self._echo(prompts, n, logprobs)
             return self._generate(prompts, n, temperature, top_p, max_tokens, normalize_stop(stop), seed)
+
+    def chat(self, body: Any) -> dict[str, Any]:
+        """One ``/v1/chat/completions`` request (:func:`dvvln.llm.chat_service.chat_completion`)."""
+        from dvvln.llm.chat_service import chat_completion
+
+        return chat_completion(self, body)
 
     def _envelope(self, choices: list[dict], prompt_tokens: int, completion_tokens: int) -> dict[str, Any]:
         return {
@@ -213,7 +221,9 @@ class _Handler(BaseHTTPRequestHandler):
         raw = self.rfile.read(length) if length else b""
         if not self._authorized() or self._injected_failure():
             return
-        if self.path.rstrip("/") != "/v1/completions":
+        routes = {"/v1/completions": self.server.service.complete, "/v1/chat/completions": self.server.service.chat}
+        route = routes.get(self.path.rstrip("/"))
+        if route is None:
             self._error(404, f"no route {self.path}", "not_found")
             return
         try:
@@ -222,7 +232,7 @@ class _Handler(BaseHTTPRequestHandler):
             self._error(400, f"request body is not JSON: {error}", "invalid_request_error")
             return
         try:
-            response = self.server.service.complete(body)
+            response = route(body)
         except RequestError as error:
             self._error(400, str(error), "invalid_request_error")
             return
