@@ -10,9 +10,13 @@ from __future__ import annotations
 import importlib
 import sys
 
-import typer
+from dvvln.llm.threads import apply_thread_policy
 
-from dvvln.cli.common import DEBUG, one_line
+apply_thread_policy()  # before anything imports torch
+
+import typer  # noqa: E402
+
+from dvvln.cli.common import DEBUG, one_line  # noqa: E402
 
 app = typer.Typer(
     name="dvvln",

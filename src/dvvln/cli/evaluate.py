@@ -258,8 +258,32 @@ def demo_command(
                       progress=lambda mode, m: typer.echo(f"  {mode}: SR {m['SR']:.1f} ({m['episodes']} episodes)"))
     _print_rows(rows, f"synthetic world val_unseen: {len(eval_data.episodes)} episodes, "
                 f"K={settings.K} P={settings.P} R={settings.R}, seed {seed}")
+    typer.echo(demo_caveat(len(eval_data.episodes)))
     report = build_report(out / "ablation", title="dvvln demo")
     typer.echo(f"report: {report}   ({time.perf_counter() - begin:.0f} s)")
+    typer.echo(f"next: {next_command(run.settings)}")
+
+
+def demo_caveat(episodes: int) -> str:
+    """The one line that says what a demo-sized table can and cannot show."""
+    return (f"what this shows: on {episodes} episodes each SR moves in steps of {100 / max(episodes, 1):.0f} points "
+            "and its interval spans most of 0-100, so the rows cannot rank the selectors; the cost columns "
+            "(s/decision, wall vs greedy) do hold at this size. Ranking needs hundreds of episodes: the next command.")
+
+
+REAL_DATA_EVAL = "dvvln eval --split val_seen --adapter r2r --selector dual --limit 100 --out runs/r2r-dual"
+
+
+def next_command(settings) -> str:
+    """The real-data run to try after the demo, or what it needs when no data is found."""
+    from dvvln.env.data_root import resolve_data_root
+
+    try:
+        root = resolve_data_root(None)
+    except FileNotFoundError:
+        return (f"{REAL_DATA_EVAL} --data DIR  (DIR holds R2R and Matterport3D connectivity; README, "
+                "'Real data')")
+    return f"{REAL_DATA_EVAL}  (data: {root})"
 
 
 def register(app: typer.Typer) -> None:
