@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from dvvln.cli import app
 from dvvln.cli.common import SHARED_OPTIONS, settings_from
+from dvvln.cli.evaluate import REAL_DATA_EVAL, next_command
 from dvvln.eval.config import (
     CONFIG_FILE,
     ConfigError,
@@ -260,6 +261,10 @@ def test_demo_takes_the_shared_options_and_records_its_ablation(tmp_path, script
     result = CliRunner().invoke(app, ["demo", "--out", str(out), "--episodes", "1", "--modes", "greedy,vote",
                                       "--K", "2", "--P", "1", "--max-new-tokens", "9", "--threads", "1"])
     assert result.exit_code == 0, result.output
+    # it says what one episode can and cannot show, where the report is, and what to run next
+    assert "what this shows: on 1 episode each SR moves in steps of 100 points" in result.output
+    assert "cannot rank the selectors" in result.output and f"report: {out / 'ablation' / 'report.html'}" in result.output
+    assert result.output.rstrip().splitlines()[-1].startswith(f"next: {REAL_DATA_EVAL}")
     recorded = tomllib.loads((out / "ablation" / CONFIG_FILE).read_text())
     assert recorded["ablate"] == {"modes": "greedy,vote"} and recorded["data"] == str(out / "world")
     assert (recorded["split"], recorded["limit"], recorded["K"], recorded["max_new_tokens"]) == ("val_unseen", 1, 2, 9)
@@ -268,6 +273,13 @@ def test_demo_takes_the_shared_options_and_records_its_ablation(tmp_path, script
     result = CliRunner().invoke(app, ["ablate", "--config", str(out / "ablation" / CONFIG_FILE), "--out", str(again)])
     assert result.exit_code == 0, result.output
     assert _records(again / "vote") == _records(out / "ablation" / "vote")
+
+
+def test_the_demos_next_command_names_the_data_it_needs(tmp_path, monkeypatch):
+    monkeypatch.setenv("DVVLN_DATA", str(tmp_path))
+    assert next_command(None) == f"{REAL_DATA_EVAL}  (data: {tmp_path.resolve()})"
+    monkeypatch.setenv("DVVLN_DATA", str(tmp_path / "missing"))
+    assert next_command(None).startswith(f"{REAL_DATA_EVAL} --data DIR")
 
 
 @pytest.mark.parametrize("command", ["eval", "ablate", "sweep", "study verifiers"])
