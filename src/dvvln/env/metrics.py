@@ -91,7 +91,12 @@ def score_episode(
     object_success: Optional[Callable[[str], bool]] = None,
     threshold: float = SUCCESS_DISTANCE,
 ) -> EpisodeScore:
-    """Score one trajectory. ``object_success(viewpoint)`` replaces the 3 m rule (REVERIE)."""
+    """Score one trajectory. ``object_success(viewpoint)`` replaces the 3 m rule (REVERIE).
+
+    SPL's shortest distance is from the start to ``goal_viewpoint`` (the reference
+    path's end) for every dataset. For REVERIE this is the official evaluation's
+    (``eval_release.py``: ``distances[start][gt['path'][-1]]``), not the distance to the
+    nearest viewpoint that sees the object; NE is measured to the same viewpoint."""
     reference = collapse(reference_path)
     predicted = collapse(predicted_path)
     goal = goal_viewpoint or reference[-1]

@@ -1,4 +1,11 @@
-"""REVERIE object annotations: ``BBox/<scan>_<viewpoint>.json``."""
+"""REVERIE object annotations: ``BBox/<scan>_<viewpoint>.json``.
+
+Each file lists the objects within 3 m of its viewpoint; an object counts as visible
+there when it has at least one box (``visible_pos`` non-empty). REVERIE's official
+evaluation (``eval_release.py`` of YuankaiQi/REVERIE) scores success and oracle
+success on visible objects only, and :meth:`BBoxIndex.holds` follows it: about a
+quarter of the listed objects have no box and do not count.
+"""
 
 from __future__ import annotations
 
@@ -34,10 +41,22 @@ class BBoxIndex:
         return self._cache[key]
 
     def object_ids(self, scan: str, viewpoint: str) -> set[str]:
+        """Every object listed at the viewpoint, with or without a box."""
         return {str(k) for k in self.entries(scan, viewpoint)}
 
+    def visible_object_ids(self, scan: str, viewpoint: str) -> set[str]:
+        """The objects with at least one box at the viewpoint (the benchmark's rule)."""
+        return {str(k) for k, v in self.entries(scan, viewpoint).items() if isinstance(v, dict) and v.get("visible_pos")}
+
     def holds(self, scan: str, viewpoint: str, object_id: str) -> bool:
-        return str(object_id) in self.object_ids(scan, viewpoint)
+        """Whether stopping at ``viewpoint`` succeeds for ``object_id``: the object is
+        annotated as visible there."""
+        return str(object_id) in self.visible_object_ids(scan, viewpoint)
+
+    def goal_viewpoints(self, scan: str, viewpoints, object_id: str) -> list[str]:
+        """The ``viewpoints`` of the scan from which ``object_id`` is visible."""
+        return [v for v in viewpoints if self.holds(scan, v, object_id)]
 
     def object_names(self, scan: str, viewpoint: str) -> list[str]:
-        return sorted({str(v.get("name", "")).strip() for v in self.entries(scan, viewpoint).values() if v.get("name")})
+        return sorted({str(v.get("name", "")).strip() for v in self.entries(scan, viewpoint).values()
+                       if isinstance(v, dict) and v.get("name")})

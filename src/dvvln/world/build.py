@@ -23,7 +23,7 @@ from dvvln.world import episodes as ep
 from dvvln.world.captioner import NoiseModel
 from dvvln.world.generate import generate_house
 from dvvln.world.house import House, HouseShape, connectivity_records
-from dvvln.world.io import write_json, write_jsonl, write_text
+from dvvln.world.io import write_json, write_text
 from dvvln.world.observations import bbox_and_objects_for_house, captions_for_house, navigable_for_house
 from dvvln.world.visibility import SceneView
 
@@ -316,7 +316,7 @@ def _build_into(root: Path, seed: int, config: WorldConfig,
     for split in SPLITS:
         write_json(root / "R2R" / f"R2R_{split}.json", r2r[split])
         write_json(root / "REVERIE" / f"REVERIE_{split}.json", reverie[split])
-        write_jsonl(root / "RxR" / f"rxr_{split}_guide.jsonl", rxr[split])
+        ep.write_rxr_guide(root / "RxR" / f"rxr_{split}_guide.jsonl", rxr[split])
         counter.add("r2r")
         counter.add("reverie")
         counter.add("rxr")

@@ -7,16 +7,20 @@ the metadata (what each instruction mentions) goes to a side file.
 
 from __future__ import annotations
 
+import gzip
 import math
+import os
 import random
 from dataclasses import dataclass
-from typing import Optional
+from pathlib import Path
+from typing import Iterable, Optional
 
 import numpy as np
 
 from dvvln.env.graph import NavGraph
 from dvvln.world import catalog
 from dvvln.world.house import STAIRWELL, House
+from dvvln.world.io import dumps, write_text
 from dvvln.world.language import R2R_STYLES, realize_r2r, realize_reverie, realize_rxr_en, realize_rxr_hi
 from dvvln.world.pathfacts import analyse
 from dvvln.world.visibility import BBOX_RANGE, SceneView
@@ -216,3 +220,38 @@ def rxr_episodes(house: House, view: SceneView, r: random.Random, path: list[int
         }
         out.append((record, meta))
     return out
+
+
+RXR_GUIDE_FIELDS = ("instruction_id", "path_id", "scan", "path", "heading", "instruction", "language")
+"""The fields of an RxR guide record that the loader reads (``dvvln.env.datasets.load_rxr``)."""
+
+
+def rxr_guide_text(records: Iterable[dict]) -> str:
+    """RxR guide annotations as JSON lines, one record a line, each checked for the
+    guide fields."""
+    lines = []
+    for i, record in enumerate(records):
+        missing = [name for name in RXR_GUIDE_FIELDS if name not in record]
+        if missing:
+            raise ValueError(f"RxR record {i} (instruction_id {record.get('instruction_id')}): "
+                             f"missing field {missing[0]!r}")
+        lines.append(dumps(record) + "\n")
+    return "".join(lines)
+
+
+def write_rxr_guide(path: Path | str, records: Iterable[dict]) -> None:
+    """Write ``rxr_<split>_guide.jsonl``, or gzipped when the name ends in ``.gz`` (the
+    official files' form); the same records give the same bytes."""
+    path = Path(path)
+    text = rxr_guide_text(records)
+    if path.suffix != ".gz":
+        write_text(path, text)
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(gzip.compress(text.encode("utf-8"), mtime=0))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
