@@ -184,12 +184,12 @@ def test_budget_seconds_needs_a_recipe(tmp_path):
 
 @pytest.mark.slow
 def test_the_embedded_model_fits_the_per_call_limit(tmp_path):
-    """The plan for the real model: 93 MiB in parts of at most 56 MiB, joined bit for bit."""
+    """The plan for the real model: 93.8 MiB in parts of at most 58 MiB, joined bit for bit."""
     from dvvln.llm.embedded import embedded_gguf_path
 
     gguf = embedded_gguf_path()
-    manifest = pack([(gguf, gguf.name)], tmp_path / "gpu", 56 << 20)
-    assert len(manifest["parts"]) == 2 and all(p["size"] <= 56 << 20 for p in manifest["parts"])
+    manifest = pack([(gguf, gguf.name)], tmp_path / "gpu", 58 << 20)
+    assert len(manifest["parts"]) == 2 and all(p["size"] <= 58 << 20 for p in manifest["parts"])
     stage = tmp_path / "stage"
     assert unpack(tmp_path / "gpu" / "call-1", stage)[0] == ["part-002"]
     missing, files = unpack(tmp_path / "gpu" / "call-2", stage)
