@@ -6,7 +6,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.request_cache import CachedUsage, RequestCache, request_key
+from dvvln.llm.request_cache import RequestCache, request_key
 
 
 def test_key_is_the_content_not_its_layout():
@@ -62,10 +62,8 @@ def test_concurrent_workers_never_leave_a_torn_entry(tmp_path):
 
 
 def test_usage_adds_cache_counts():
-    total = CachedUsage()
-    total.add(CachedUsage(calls=1, prompt_tokens=5, cache_hits=2, requests=1))
-    total.add(CachedUsage(calls=1, cache_hits=3))
+    total = TokenUsage()
+    total.add(TokenUsage(calls=1, prompt_tokens=5, cache_hits=2, requests=1))
+    total.add(TokenUsage(calls=1, cache_hits=3))
     assert total.cache_counts() == {"cache_hits": 5, "requests": 1} and total.prompt_tokens == 5
-    assert TokenUsage(**total.as_dict()).calls == 2  # records rebuild a TokenUsage from it
-    plain = TokenUsage(calls=3)
-    assert CachedUsage.of(plain).calls == 3 and CachedUsage.of(total) is total
+    assert TokenUsage(**total.as_dict()) == total  # records rebuild a TokenUsage from it, counts included

@@ -25,6 +25,7 @@ from dvvln.agent.verification import SALIENCE_RULES
 from dvvln.env.data_root import resolve_data_root
 from dvvln.env.datasets import LOADERS
 from dvvln.env.observations import CAPTION_LAYOUTS, OPTION_ORDERS
+from dvvln.eval.budget import FLAGS as BUDGET_FLAGS
 from dvvln.eval.setup import AUTOCAST_MODES, BACKEND_KINDS, ENTITY_EXTRACTORS, EvalSettings, adapter_option_order
 
 DATA_HELP = "Data root (default: $DVVLN_DATA, else ../shared/data when it exists)."
@@ -111,7 +112,7 @@ def _shared(name: str, annotation: Any, flags: str, help: str, key: Optional[str
     else:
         default = getattr(_DEFAULTS, key)
     panel = "Data" if key in ("data", "annotations", "dataset", "split", "limit") else (
-        "Backend" if key.startswith("backend.") else "Agent")
+        "Backend" if key.startswith("backend.") else "Budget" if key in BUDGET_FLAGS else "Agent")
     return SharedOption(name, key, annotation, typer.Option(default, *flags.split(), help=help, metavar=metavar,
                                                             rich_help_panel=panel))
 
@@ -187,11 +188,22 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("device", str, "--device", "hf backend: auto, cpu or cuda.", key="backend.device"),
     _shared("dtype", str, "--dtype", "Weights: auto (fp32 on CPU, bf16 on a bf16-capable GPU), fp32 or bf16 "
             "(hf); vLLM's dtype names with --backend vllm.", key="backend.dtype"),
+    _shared("concurrency", Optional[int], "--concurrency", "openai, openai-chat: requests in flight at once "
+            "(default 4); the results do not depend on it.", key="backend.concurrency"),
+    # budget (eval.budget; docs/llm.md)
+    _shared("max_tokens_total", Optional[int], "--max-tokens-total", "Stop at an episode boundary before the "
+            "run's prompt + completion tokens would pass N (exit 75); cached answers are free."),
+    _shared("price_in", Optional[float], "--price-in", "USD per million prompt tokens (metrics.json reports "
+            "cost_usd).", metavar="USD"),
+    _shared("price_out", Optional[float], "--price-out", "USD per million completion tokens.", metavar="USD"),
+    _shared("max_cost", Optional[float], "--max-cost", "Stop at an episode boundary before the run would pass "
+            "USD at --price-in/--price-out (exit 75); raise it and rerun to continue.", metavar="USD"),
 )
 SHARED_NAMES = tuple(o.name for o in SHARED_OPTIONS)
 CONFIG_HELP = ("TOML file whose values are the defaults of this command's options (options given here override "
                "them): EvalSettings fields at the top (K = 4, selector = \"dual\", data = \"...\"), a table named "
-               "backend (kind, model, adapter, base_url, threads, autocast, device, dtype, cache, use_cache, api_key_env) and one named after the "
+               "backend (kind, model, adapter, base_url, threads, autocast, device, dtype, cache, use_cache, api_key_env, "
+               "concurrency) and one named after the "
                "command (eval, ablate, sweep, study-verifiers) for its own options; a run's OUT/config.toml is one.")
 
 

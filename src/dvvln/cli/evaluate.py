@@ -15,6 +15,7 @@ from typing import Iterator, Optional, Sequence
 import typer
 
 from dvvln.cli.common import Run, evaluation_options, number_list
+from dvvln.eval.budget import BudgetReached
 from dvvln.eval.progress import Reporter, exit_code_of, interrupted_message, reporting, signals_raise
 
 OutOpt = typer.Option(..., "--out", help="Output directory (results.jsonl, submission.json, metrics.json, "
@@ -23,6 +24,9 @@ RayOpt = typer.Option(None, "--ray", help="Shard episodes over Ray workers: 'loc
                       "cluster address.")
 WorkersOpt = typer.Option(2, "--workers", help="Ray workers (with --ray).")
 ModesOpt = typer.Option("greedy,vote,tfv,mev,dual,dual-ev,dual-adaptive", "--modes", help="Comma-separated selectors to run.")
+DryRunOpt = typer.Option(False, "--dry-run", help="Print the requests and tokens the run would take, estimated from "
+                         "the finished episodes in OUT or else the first 2 run in a temporary folder; writes nothing "
+                         "into OUT.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No status lines or progress on stderr (errors and results still "
                         "print).")
 
@@ -60,7 +64,10 @@ class Job:
 @contextlib.contextmanager
 def running(out: Path, quiet: bool, folders: Optional[Sequence[Path]] = None, keeps: bool = True) -> Iterator[Job]:
     """Run a long command: progress on stderr (unless quiet), and SIGINT or SIGTERM
-    stop it with one line on what was saved and exit status 130 or 143."""
+    stop it with one line on what was saved and exit status 130 or 143; a run stopped by
+    its budget (--max-tokens-total, --max-cost) prints its one line and exits with 75."""
+    from dvvln.cli.train import EXIT_RESUME
+
     job = Job(out, Reporter(quiet=quiet), folders, keeps)
     with reporting(job.report), signals_raise():
         try:
@@ -68,6 +75,9 @@ def running(out: Path, quiet: bool, folders: Optional[Sequence[Path]] = None, ke
         except KeyboardInterrupt as stop:
             typer.echo(job.message(), err=True)
             raise typer.Exit(exit_code_of(stop)) from None
+        except BudgetReached as reached:
+            typer.echo(str(reached), err=True)
+            raise typer.Exit(EXIT_RESUME) from None
 
 
 def loading_data(settings) -> str:
@@ -89,40 +99,62 @@ def record_ablation(run: Run, out: Path, modes: list[str], command_values: dict)
         run.record(out / mode, mode_settings)
 
 
-def _print_rows(rows, title):
+def _print_rows(rows, title, dataset=None):
+    """The ablation table. RxR's primary metrics, nDTW and SDTW, come first when the
+    dataset (``dataset``, else the title's first word) is rxr; a metric a row lacks
+    prints as "-"."""
     from rich.table import Table
 
     from dvvln.cli.common import print_table
 
+    dataset = (dataset or (title.split() or [""])[0]).lower()
+    metrics = ("nDTW", "SDTW", "SR", "SPL", "NE", "OSR") if dataset == "rxr" else ("SR", "SPL", "NE", "OSR", "nDTW")
+    with_ci = ("nDTW", "SDTW", "SR") if dataset == "rxr" else ("SR",)
+
+    def cell(r, key):
+        value = r.get(key)
+        if not isinstance(value, (int, float)):
+            return "-"
+        ci = r.get(f"{key}_CI") if key in with_ci else None
+        return f"{value:.{2 if key == 'NE' else 1}f}" + (f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "")
+
     table = Table(title=title)
-    for column in ("mode", "episodes", "SR", "SPL", "NE", "OSR", "nDTW", "s/decision", "wall vs greedy"):
+    for column in ("mode", "episodes", *metrics, "s/decision", "wall vs greedy"):
         table.add_column(column, justify="right")
     for r in rows:
-        ci = r.get("SR_CI")
-        sr = f"{r['SR']:.1f}" + (f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "")
         cost = r.get("cost_per_decision") or {}
         rel = (r.get("relative_cost") or {}).get("wall_seconds")
         mode = r["mode"] if r.get("verifiers", "model") == "model" else f"{r['mode']} [{r['verifiers']}]"
-        table.add_row(mode, str(r["episodes"]), sr, f"{r['SPL']:.1f}", f"{r['NE']:.2f}", f"{r['OSR']:.1f}",
-                      f"{r['nDTW']:.1f}", f"{cost.get('wall_seconds', 0):.3f}",
+        table.add_row(mode, str(r["episodes"]), *(cell(r, key) for key in metrics),
+                      f"{cost.get('wall_seconds', 0):.3f}",
                       f"{rel:.2f}x" if rel else ("1.00x" if r["mode"] == "greedy" else "-"))
     print_table(table)
 
 
 @evaluation_options("eval")
 def eval_command(run: Run, out: Path = OutOpt, ray: Optional[str] = RayOpt, workers: int = WorkersOpt,
-                 quiet: bool = QuietOpt) -> None:
+                 dry_run: bool = DryRunOpt, quiet: bool = QuietOpt) -> None:
     """Evaluate the DV-VLN agent on a split; writes OUT/submission.json, OUT/metrics.json, per-step traces and
     OUT/config.toml (`dvvln eval --config OUT/config.toml --out NEW` runs it again)."""
-    if ray is None and "workers" in run.given:
-        from dvvln.cli.common import fail
+    from dvvln.cli.common import fail
 
-        fail("--workers applies only with --ray")
     settings = run.settings
-    with running(out, quiet) as job:
+    if ray is None and "workers" in run.given:
+        fail("--workers applies only with --ray")
+    if ray is not None and (dry_run or settings.max_tokens_total is not None or settings.max_cost is not None):
+        fail("--dry-run, --max-tokens-total and --max-cost apply without --ray")
+    with running(out, quiet, keeps=not dry_run) as job:
         job.report.status(loading_data(settings))
         eval_data = run.load()
         job.expect(eval_data.episodes)
+        if dry_run:
+            from dvvln.eval.estimate import estimate_run, estimate_text
+
+            job.report.status(loading_model(settings.backend))
+            estimate = estimate_run(run.backend(), eval_data, settings, out)
+            typer.echo(json.dumps(estimate))
+            typer.echo(estimate_text(estimate))
+            return
         run.record(out, command_values={"ray": ray, "workers": workers})
         if ray is not None:
             from dvvln.eval.distributed import run_sharded
@@ -266,7 +298,8 @@ def demo_command(
 
 def demo_caveat(episodes: int) -> str:
     """The one line that says what a demo-sized table can and cannot show."""
-    return (f"what this shows: on {episodes} episodes each SR moves in steps of {100 / max(episodes, 1):.0f} points "
+    return (f"what this shows: on {episodes} episode{'s' if episodes != 1 else ''} each SR moves in steps of "
+            f"{100 / max(episodes, 1):.0f} points "
             "and its interval spans most of 0-100, so the rows cannot rank the selectors; the cost columns "
             "(s/decision, wall vs greedy) do hold at this size. Ranking needs hundreds of episodes: the next command.")
 

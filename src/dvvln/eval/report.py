@@ -113,6 +113,30 @@ def _metrics_table(metrics: dict[str, dict], costs: dict[str, dict]) -> str:
             f"<th>verified / agreed / fallback</th></tr>{''.join(rows)}</table>")
 
 
+#: the run totals shown beside the per-decision costs: (key in metrics.json's cost_total, label)
+TOTAL_FIELDS = (("prompt_tokens", "prompt tokens"), ("generated_tokens", "completion tokens"),
+                ("requests", "requests"), ("cache_hits", "cache hits"))
+
+
+def _cost_table(metrics: dict[str, dict]) -> str:
+    """Tokens and requests per episode and for the run (metrics.json's cost_total and
+    cost_per_episode), and USD where the run had prices; empty for runs without them."""
+    rows = []
+    for name, m in metrics.items():
+        total, per = m.get("cost_total"), m.get("cost_per_episode") or {}
+        if not total:
+            continue
+        usd = m.get("cost_usd") or {}
+        cells = "".join(f"<td>{per.get(key, 0):.1f} / {total.get(key, 0):.0f}</td>" for key, _ in TOTAL_FIELDS)
+        price = f"${usd['per_episode']:.4f} / ${usd['total']:.4f}" if usd else "-"
+        rows.append(f"<tr><th>{html.escape(name)}</th><td>{total.get('episodes', '-')}</td>{cells}<td>{price}</td></tr>")
+    if not rows:
+        return ""
+    head = "".join(f"<th>{label}<br><small>per episode / run</small></th>" for _, label in TOTAL_FIELDS)
+    return (f"<table id='cost'><tr><th>run</th><th>episodes</th>{head}<th>USD<br><small>per episode / run</small>"
+            f"</th></tr>{''.join(rows)}</table>")
+
+
 def _on_path_table(metrics: dict[str, dict]) -> str:
     """The run's own decisions wherever it stood on the reference path: does verification
     pick the expert's action more often than the vote it overrides?"""
@@ -247,7 +271,7 @@ def build_report(folder: Path, out: Optional[Path] = None, max_episodes: int = 2
         "<h2>Metrics (95% bootstrap intervals)</h2>",
         "<p><small>Cost per decision: mean over the run's episodes' recorded costs, 95% bootstrap interval over "
         "episodes (seed 0).</small></p>",
-        _metrics_table(metrics, costs), _on_path_table(metrics),
+        _metrics_table(metrics, costs), _cost_table(metrics), _on_path_table(metrics),
         "<h2>Plots</h2>", f"<div class='plots'>{''.join(plots)}</div>",
         "<h2>SR by length</h2>", f"<p><small>{html.escape(success_note)} Buckets split every run's judged episodes "
         "into groups of similar size; intervals are 95% bootstraps over the bucket's episodes (seed 0).</small></p>",

@@ -35,12 +35,13 @@ from dvvln.env.objects import BBoxIndex
 from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import atomic_write_json, score_predictions, write_submission
 from dvvln.env.teacher import Teacher
+from dvvln.eval.budget import Budget, BudgetReached, Spent, cost_totals
 from dvvln.eval.ceiling import teacher_summary
 from dvvln.eval.progress import Reporter, current_reporter, resuming_message
 
 RESULTS = "results.jsonl"
 COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens",
-             "cached_prompt_tokens")
+             "cached_prompt_tokens", "requests", "cache_hits")
 SUBMISSION = "submission.json"
 METRICS = "metrics.json"
 
@@ -48,7 +49,8 @@ METRICS = "metrics.json"
 def _cost_counters(usage) -> tuple:
     """The running values behind COST_KEYS, in that order."""
     return (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens,
-            usage.scored_tokens, getattr(usage, "cached_prompt_tokens", 0))
+            usage.scored_tokens, getattr(usage, "cached_prompt_tokens", 0), getattr(usage, "requests", 0),
+            getattr(usage, "cache_hits", 0))
 
 
 def read_results(path: Path) -> dict[str, dict]:
@@ -237,6 +239,7 @@ class EvalRunner:
         avoid_revisits: bool = False,
         verifiers: str = "model",
         progress: Optional[Reporter] = None,
+        budget: Optional[Budget] = None,
     ):
         self.episodes = list(episodes)
         self.graphs = graphs
@@ -256,6 +259,10 @@ class EvalRunner:
         #: where run() reports (default: dvvln.eval.progress.current_reporter(), silent outside a job)
         self.progress = progress
         self.task = None
+        #: the token and cost budget (default: the one ``config`` holds, eval.budget)
+        self.budget = budget if budget is not None else Budget.of(self.config)
+        #: what the episodes in results.jsonl paid (read by run_episodes, added to by _write)
+        self.spent = Spent()
 
     @property
     def results_path(self) -> Path:
@@ -272,17 +279,30 @@ class EvalRunner:
         ``skip`` ids (finished before a kill) left out of their groups. So a resumed run
         puts every unfinished episode in the group it had in the uninterrupted run:
         only a group the kill fell inside runs with fewer members.
+
+        With a budget (eval.budget) a group starts with only the episodes that fit in
+        what is left at the mean cost of the finished ones (every episode in the
+        results file counts); when fewer than the whole group fit, the run stops after
+        them with :class:`~dvvln.eval.budget.BudgetReached`.
         """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         repair_tail(self.results_path)
         skip = set(skip)
         size = self.batch_episodes or max(1, len(episodes))
+        self.spent = Spent.of(read_results(self.results_path).values()) if self.budget.limited else Spent()
         finished = 0
         with open(self.results_path, "a", encoding="utf-8") as sink:
             for start in range(0, len(episodes), size):
                 group = [e for e in episodes[start:start + size] if e.episode_id not in skip]
-                if group:
-                    finished += self._run_group(group, sink)
+                if not group:
+                    continue
+                fits = self.budget.fit(self.spent, len(group)) if self.budget.limited else len(group)
+                if fits:
+                    finished += self._run_group(group[:fits], sink)
+                if fits < len(group):
+                    saved = len({e.episode_id for e in self.episodes} & set(read_results(self.results_path)))
+                    raise BudgetReached(self.budget.reached_message(self.spent, saved, len(self.episodes),
+                                                                    self.out_dir))
         return finished
 
     def _run_group(self, group: Sequence[Episode], sink) -> int:
@@ -326,6 +346,7 @@ class EvalRunner:
         sink.write(json.dumps(record) + "\n")
         sink.flush()
         os.fsync(sink.fileno())
+        self.spent.add(record)
         self.counts["episodes"] += 1
         self.counts[f"ended_by_{state.ended_by}"] += 1
         if self.task is not None:
@@ -372,6 +393,8 @@ class EvalRunner:
             metrics["cost_per_decision"] = {
                 key: round(sum(r["cost"].get(key, 0.0) for r in costed) / costed_decisions, 5) for key in COST_KEYS
             }
+        # the run's totals and means per episode (and in USD with --price-in/--price-out)
+        metrics.update(cost_totals(costed, COST_KEYS, self.budget))
         atomic_write_json(self.out_dir / METRICS, metrics)
         return metrics
 

@@ -31,6 +31,7 @@ from dvvln.env.observations import (
     check_caption_layout,
     check_option_order,
 )
+from dvvln.eval.budget import check_budget
 from dvvln.llm.base import LLMBackend
 
 ADAPTERS_DIR = Path(__file__).resolve().parent.parent / "adapters"
@@ -156,6 +157,8 @@ class BackendSpec:
     use_cache: bool = True
     #: openai and openai-chat: the environment variable holding the API key (its name, never the key)
     api_key_env: Optional[str] = None
+    #: openai and openai-chat: requests in flight at once (None: the backend's default, 4)
+    concurrency: Optional[int] = None
 
     def __post_init__(self) -> None:
         if self.adapter is None or self.adapter == "":
@@ -176,8 +179,11 @@ class BackendSpec:
             raise ValueError(f"unknown dtype {self.dtype!r} for --backend hf: choose from {', '.join(HF_DTYPES)}")
         if self.kind == "hf" and not re.fullmatch(HF_DEVICE_PATTERN, self.device):
             raise ValueError(f"unknown device {self.device!r}: use auto, cpu, cuda, cuda:N or mps")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        for name, value in (("threads", self.threads), ("concurrency", self.concurrency)):
+            if value is not None and value < 1:
+                raise ValueError(f"--{name} must be >= 1, got {value}")
+        if self.concurrency is not None and self.kind not in HTTP_KINDS:
+            raise ValueError(f"--concurrency applies to --backend openai or openai-chat, not {self.kind}")
         if self.kind in HTTP_KINDS and not self.base_url:
             raise ValueError(f"the {self.kind} backend needs --base-url (e.g. http://127.0.0.1:8000/v1)")
         if self.api_key_env is not None and self.kind not in HTTP_KINDS:
@@ -198,11 +204,11 @@ class BackendSpec:
     @classmethod
     def of(cls, kind: str = "hf", model: Optional[str] = None, adapter: Optional[str] = None,
            base_url: Optional[str] = None, threads: Optional[int] = None, **options) -> "BackendSpec":
-        """From keyword arguments: ``autocast``, ``device``, ``dtype``, ``cache``, ``use_cache``
-        and ``api_key_env`` among ``options`` fill the spec's fields, the rest go to the
+        """From keyword arguments: ``autocast``, ``device``, ``dtype``, ``cache``, ``use_cache``,
+        ``api_key_env`` and ``concurrency`` among ``options`` fill the spec's fields, the rest go to the
         backend class."""
         typed = {name: options.pop(name) for name in ("autocast", "device", "dtype", "cache", "use_cache",
-                                                      "api_key_env") if name in options}
+                                                      "api_key_env", "concurrency") if name in options}
         return cls(kind, model, adapter, base_url, threads, options=options, **typed)
 
     @classmethod
@@ -221,6 +227,8 @@ class BackendSpec:
         for name in ("device", "dtype"):
             if getattr(self, name) != "auto":
                 kwargs[name] = getattr(self, name)
+        if self.concurrency is not None:
+            kwargs["concurrency"] = self.concurrency
         kwargs.update(self.options)
         return kwargs
 
@@ -262,6 +270,12 @@ class EvalSettings:
     mev: str = "model"
     #: what verified selectors score: per-action or per-sample (agent.navigator.CANDIDATE_RULES)
     candidates: str = "per-action"
+    #: the run's budget (eval.budget): prompt + completion tokens, prices in USD per million
+    #: prompt and completion tokens, and USD at those prices; None: no limit, no price
+    max_tokens_total: Optional[int] = None
+    price_in: Optional[float] = None
+    price_out: Optional[float] = None
+    max_cost: Optional[float] = None
     #: the LLM backend (a table in a config file)
     backend: BackendSpec = field(default_factory=BackendSpec)
     #: free-form labels recorded with the run
@@ -297,6 +311,7 @@ class EvalSettings:
             raise ValueError(f"unknown MEV salience {self.mev_salience!r}: choose from {', '.join(SALIENCE_RULES)}")
         if self.option_order is not None:
             check_option_order(self.option_order)
+        check_budget(self.max_tokens_total, self.price_in, self.price_out, self.max_cost)
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -24,6 +24,10 @@ class TokenUsage:
     seconds: float = 0.0
     #: Prompt tokens served from a head prefilled once for several prompts (HF backend).
     cached_prompt_tokens: int = 0
+    #: HTTP backends: answers served from the request cache (no request sent, no token
+    #: paid) and requests sent to the server (retries not counted)
+    cache_hits: int = 0
+    requests: int = 0
 
     def add(self, other: "TokenUsage") -> None:
         self.calls += other.calls
@@ -33,6 +37,8 @@ class TokenUsage:
         self.scored_tokens += other.scored_tokens
         self.seconds += other.seconds
         self.cached_prompt_tokens += other.cached_prompt_tokens
+        self.cache_hits += other.cache_hits
+        self.requests += other.requests
 
     def as_dict(self) -> dict:
         return {
@@ -43,7 +49,13 @@ class TokenUsage:
             "scored_tokens": self.scored_tokens,
             "seconds": round(self.seconds, 4),
             "cached_prompt_tokens": self.cached_prompt_tokens,
+            "cache_hits": self.cache_hits,
+            "requests": self.requests,
         }
+
+    def cache_counts(self) -> dict:
+        """Answers served from the request cache and requests sent."""
+        return {"cache_hits": self.cache_hits, "requests": self.requests}
 
 
 @dataclass

@@ -33,8 +33,9 @@ from typing import Any, Callable, Optional, Sequence
 
 import httpx
 
+from dvvln.llm.base import TokenUsage
 from dvvln.llm.openai_compat import MAX_STOP_STRINGS, BackendError, JSONClient, api_key_from_env
-from dvvln.llm.request_cache import CachedUsage, RequestCache, request_key
+from dvvln.llm.request_cache import RequestCache, request_key
 from dvvln.llm.util import UsageAccounting, check_generate_args, cut_at_stop
 
 Messages = list[dict]
@@ -68,8 +69,8 @@ class OpenAIChatBackend(UsageAccounting):
         self.cache = cache if isinstance(cache, RequestCache) or cache is None else RequestCache(cache)
         self._model = None if model in (None, "", "default") else model
         self.name = name or f"openai-chat:{self._model or 'default'}@{self.base_url}"
-        self.usage = CachedUsage()
-        self.last_usage = CachedUsage()
+        self.usage = TokenUsage()
+        self.last_usage = TokenUsage()
         #: False once the server refused ``n`` or answered fewer choices: one request per sample
         self.multiple_choices = True
         self._lock = threading.Lock()
@@ -81,16 +82,6 @@ class OpenAIChatBackend(UsageAccounting):
             self.adapter_config = read_adapter_config(adapter)
 
     # ------------------------------------------------------------------ http
-
-    @property
-    def usage(self) -> CachedUsage:
-        """Running totals with the cache's counts (``usage.cache_hits``, ``usage.requests``);
-        a TokenUsage set here (a run measuring itself alone) is kept as a CachedUsage."""
-        return self._usage
-
-    @usage.setter
-    def usage(self, value) -> None:
-        self._usage = CachedUsage.of(value)
 
     @property
     def retries(self) -> int:
@@ -117,7 +108,7 @@ class OpenAIChatBackend(UsageAccounting):
         with ThreadPoolExecutor(max_workers=min(self.concurrency, len(items))) as pool:
             return list(pool.map(function, items))
 
-    def _post(self, payload: dict, expected: int, usage: CachedUsage) -> list[dict]:
+    def _post(self, payload: dict, expected: int, usage: TokenUsage) -> list[dict]:
         """The choices of one request, checked against the protocol."""
         url = f"{self.base_url}/chat/completions"
         body = self.http.request("POST", "/chat/completions", payload)
@@ -156,7 +147,7 @@ class OpenAIChatBackend(UsageAccounting):
         payload.update(extra or {})
         return payload
 
-    def _sample(self, payload: dict, usage: CachedUsage) -> list[dict]:
+    def _sample(self, payload: dict, usage: TokenUsage) -> list[dict]:
         """``payload["n"]`` choices: from the cache, one request with ``n``, or one request per sample."""
         samples = payload["n"]
         keys = [request_key({"base_url": self.base_url, **payload, "sample": i}) for i in range(samples)]
@@ -215,7 +206,7 @@ class OpenAIChatBackend(UsageAccounting):
         if max_new_tokens == 0:
             return [[""] * n for _ in conversations]
         started = time.perf_counter()
-        usage = CachedUsage(calls=1, prompts=len(conversations))
+        usage = TokenUsage(calls=1, prompts=len(conversations))
         samples = 1 if temperature == 0 else n
 
         def run(messages: Messages) -> list[str]:
@@ -247,7 +238,7 @@ class OpenAIChatBackend(UsageAccounting):
         if len(prompts) != len(options):
             raise ValueError(f"score_choices: {len(prompts)} prompts but {len(options)} option lists")
         started = time.perf_counter()
-        usage = CachedUsage(calls=1, prompts=len(prompts))
+        usage = TokenUsage(calls=1, prompts=len(prompts))
         extra = {"logprobs": True, "top_logprobs": TOP_LOGPROBS}
 
         def run(item: tuple[str, Sequence[str]]) -> list[float]:

@@ -19,11 +19,8 @@ import json
 import os
 import tempfile
 import threading
-from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Optional
-
-from dvvln.llm.base import TokenUsage
 
 FORMAT = 1
 
@@ -101,29 +98,3 @@ class RequestCache:
             except OSError:
                 pass
             raise
-
-
-@dataclass
-class CachedUsage(TokenUsage):
-    """TokenUsage plus the request cache's counts: answers served from the cache
-    (``cache_hits``: no request sent, no token paid) and requests sent (``requests``).
-    ``as_dict`` stays TokenUsage's (records rebuild a TokenUsage from it); ``cache_counts``
-    has the two counts."""
-
-    cache_hits: int = 0
-    requests: int = 0
-
-    @classmethod
-    def of(cls, usage: TokenUsage) -> "CachedUsage":
-        """``usage`` as a CachedUsage (itself when it is one)."""
-        if isinstance(usage, CachedUsage):
-            return usage
-        return cls(**{f.name: getattr(usage, f.name) for f in fields(TokenUsage)})
-
-    def add(self, other: TokenUsage) -> None:
-        super().add(other)
-        self.cache_hits += getattr(other, "cache_hits", 0)
-        self.requests += getattr(other, "requests", 0)
-
-    def cache_counts(self) -> dict:
-        return {"cache_hits": self.cache_hits, "requests": self.requests}
