@@ -261,7 +261,8 @@ def demo_command(
     out: Path = typer.Option(Path("dvvln-demo"), "--out", help="Where the world, runs and report go."),
     episodes: int = typer.Option(3, "--episodes", help="val_unseen episodes in the ablation."),
     seed: int = typer.Option(0, "--seed", help="Seed of the world and of every sampled draw."),
-    modes: str = typer.Option("greedy,vote,tfv,mev,dual", "--modes", help="Selectors to compare (the paper's ablation rows; add dual-ev, dual-adaptive)."),
+    modes: str = typer.Option("greedy,vote,dual", "--modes", help="Selectors to compare (greedy, vote and dual keep "
+                              "the demo within 3 minutes on 2 cores; greedy,vote,tfv,mev,dual is the paper's ablation)."),
     adapter: str = typer.Option("world", "--adapter", help="Adapter for the embedded model (shipped: world, r2r)."),
     quiet: bool = QuietOpt,
 ) -> None:
