@@ -34,9 +34,9 @@ from typing import Any, Callable, Optional, Sequence
 import httpx
 
 from dvvln.llm.base import TokenUsage
-from dvvln.llm.openai_compat import MAX_STOP_STRINGS, BackendError, JSONClient, api_key_from_env
+from dvvln.llm.openai_compat import MAX_STOP_STRINGS, BackendError, JSONClient, ServedBackend, api_key_from_env
 from dvvln.llm.request_cache import RequestCache, request_key
-from dvvln.llm.util import UsageAccounting, check_generate_args, cut_at_stop
+from dvvln.llm.util import check_generate_args, cut_at_stop
 
 Messages = list[dict]
 TOP_LOGPROBS = 20  # the OpenAI API limit
@@ -46,7 +46,7 @@ def user_message(prompt: str) -> Messages:
     return [{"role": "user", "content": prompt}]
 
 
-class OpenAIChatBackend(UsageAccounting):
+class OpenAIChatBackend(ServedBackend):
     """LLMBackend over ``/v1/chat/completions``.
 
     ``model``: the served model id; "default" asks ``/v1/models`` for the first.
@@ -67,40 +67,13 @@ class OpenAIChatBackend(UsageAccounting):
         self.concurrency = concurrency
         self.messages = messages or user_message
         self.cache = cache if isinstance(cache, RequestCache) or cache is None else RequestCache(cache)
-        self._model = None if model in (None, "", "default") else model
+        self.serve(model, adapter)
         self.name = name or f"openai-chat:{self._model or 'default'}@{self.base_url}"
-        self.usage = TokenUsage()
-        self.last_usage = TokenUsage()
         #: False once the server refused ``n`` or answered fewer choices: one request per sample
         self.multiple_choices = True
         self._lock = threading.Lock()
-        self.adapter = str(adapter) if adapter is not None else None
-        self.adapter_config = None
-        if adapter is not None:
-            from dvvln.llm.adapters import read_adapter_config  # imports torch: only when asked
-
-            self.adapter_config = read_adapter_config(adapter)
 
     # ------------------------------------------------------------------ http
-
-    @property
-    def retries(self) -> int:
-        return self.http.retries
-
-    @property
-    def model(self) -> str:
-        if self._model is None:
-            self._model = self.http.first_model()
-        return self._model
-
-    def close(self) -> None:
-        self.http.close()
-
-    def __enter__(self) -> "OpenAIChatBackend":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _map(self, function, items: list) -> list:
         if len(items) <= 1 or self.concurrency == 1:

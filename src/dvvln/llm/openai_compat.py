@@ -142,7 +142,46 @@ class JSONClient:
         return str(data[0]["id"])
 
 
-class OpenAICompatBackend(UsageAccounting):
+class ServedBackend(UsageAccounting):
+    """What the HTTP backends share: the served model's id (asked from ``/v1/models``
+    once when not given), the adapter whose prompt settings apply (the server holds
+    the weights, e.g. `dvvln model merge` of it), usage accounting and closing."""
+
+    http: JSONClient
+
+    def serve(self, model: Optional[str], adapter: Optional[str | os.PathLike]) -> None:
+        self._model = None if model in (None, "", "default") else model
+        self.usage = TokenUsage()
+        self.last_usage = TokenUsage()
+        self.adapter = str(adapter) if adapter is not None else None
+        self.adapter_config = None
+        if adapter is not None:
+            from dvvln.llm.adapters import read_adapter_config  # imports torch: only when asked
+
+            self.adapter_config = read_adapter_config(adapter)
+
+    @property
+    def retries(self) -> int:
+        return self.http.retries
+
+    @property
+    def model(self) -> str:
+        """The served model id (asked from /v1/models once when not given)."""
+        if self._model is None:
+            self._model = self.http.first_model()
+        return self._model
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class OpenAICompatBackend(ServedBackend):
     """LLMBackend over HTTP.
 
     ``model``: the served model id; "default" asks ``/v1/models`` for the first.
@@ -176,43 +215,13 @@ class OpenAICompatBackend(UsageAccounting):
         self.concurrency = concurrency
         self.prompts_per_request = prompts_per_request
         self.score_max_tokens = score_max_tokens
-        self._model = None if model in (None, "", "default") else model
+        self.serve(model, adapter)
         self.name = name or f"openai:{self._model or 'default'}@{self.base_url}"
-        self.usage = TokenUsage()
-        self.last_usage = TokenUsage()
-        # The server holds the weights (e.g. `dvvln model merge` of this adapter); the
-        # adapter's config still says how that model was trained to be prompted.
-        self.adapter = str(adapter) if adapter is not None else None
-        self.adapter_config = None
-        if adapter is not None:
-            from dvvln.llm.adapters import read_adapter_config  # imports torch: only when asked
-
-            self.adapter_config = read_adapter_config(adapter)
 
     # ------------------------------------------------------------------ http
 
-    @property
-    def retries(self) -> int:
-        return self.http.retries
-
-    def close(self) -> None:
-        self.http.close()
-
-    def __enter__(self) -> "OpenAICompatBackend":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def _request(self, method: str, path: str, payload: Optional[dict] = None) -> dict[str, Any]:
         return self.http.request(method, path, payload)
-
-    @property
-    def model(self) -> str:
-        """The served model id (asked from /v1/models once when not given)."""
-        if self._model is None:
-            self._model = self.http.first_model()
-        return self._model
 
     def _map_chunks(self, function, chunks: list) -> list:
         if len(chunks) == 1 or self.concurrency == 1:
