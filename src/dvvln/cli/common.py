@@ -40,6 +40,12 @@ def choices(names: Iterable[str]) -> str:
     return "[" + "|".join(names) + "]"
 
 
+EXIT_RESUME = 75
+"""The exit code of a run that stopped at a point it resumes from (EX_TEMPFAIL): `dvvln
+train` over --max-resident-gb (rerun with --resume), an evaluation at its token or cost
+budget (rerun with a higher one)."""
+
+
 def fail(message: object) -> NoReturn:
     """A clean one-line error and exit status 2; with ``--debug`` an exception
     ``message`` is raised instead, so its traceback shows."""

@@ -14,7 +14,7 @@ from typing import Iterator, Optional, Sequence
 
 import typer
 
-from dvvln.cli.common import Run, evaluation_options, number_list
+from dvvln.cli.common import EXIT_RESUME, Run, evaluation_options, number_list
 from dvvln.eval.budget import BudgetReached
 from dvvln.eval.progress import Reporter, exit_code_of, interrupted_message, reporting, signals_raise
 
@@ -66,8 +66,6 @@ def running(out: Path, quiet: bool, folders: Optional[Sequence[Path]] = None, ke
     """Run a long command: progress on stderr (unless quiet), and SIGINT or SIGTERM
     stop it with one line on what was saved and exit status 130 or 143; a run stopped by
     its budget (--max-tokens-total, --max-cost) prints its one line and exits with 75."""
-    from dvvln.cli.train import EXIT_RESUME
-
     job = Job(out, Reporter(quiet=quiet), folders, keeps)
     with reporting(job.report), signals_raise():
         try:
@@ -197,7 +195,7 @@ def ablate_command(run: Run, out: Path = OutOpt, modes: str = ModesOpt, quiet: b
                 f"K={settings.K} P={settings.P} R={settings.R} seed={settings.seed}"
                 + (", avoiding revisits (not the paper's agent)" if settings.avoid_revisits else "")
                 + (f", MEV salience {settings.mev_salience}" if settings.mev_salience != "window" else "")
-                + (", greedy first candidate" if settings.greedy_candidate else ""))
+                + (", greedy first candidate" if settings.greedy_candidate else ""), dataset=settings.dataset)
     typer.echo(f"wrote {out / 'ablation.json'} and {out / 'ablation.md'}")
 
 

@@ -11,11 +11,8 @@ from typing import Optional
 
 import typer
 
-from dvvln.cli.common import DataOption, data_root_or_exit
+from dvvln.cli.common import EXIT_RESUME, DataOption, data_root_or_exit
 
-EXIT_RESUME = 75
-"""`dvvln train`'s exit code when --max-resident-gb stopped it at a checkpoint (EX_TEMPFAIL:
-run it again with --resume)."""
 
 
 def _split_list(value: Optional[str]) -> tuple[str, ...]:

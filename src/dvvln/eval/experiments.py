@@ -20,7 +20,7 @@ SWEEP_P = (1, 2, 4, 6)
 # the sweep's axes (each an EvalSettings field): its run-folder prefix and its plot label
 SWEEP_AXES = {"K": ("K", "candidates K"), "P": ("P", "verification samples P"),
               "temperature": ("T", "candidate sampling temperature")}
-TABLE_KEYS = ("SR", "SPL", "NE", "OSR", "nDTW")
+TABLE_KEYS = ("SR", "SPL", "NE", "OSR", "nDTW", "SDTW")
 
 
 def run_one(backend: LLMBackend, data: EvalData, settings: EvalSettings, out_dir: Path, extractor=None) -> dict:
@@ -143,8 +143,8 @@ def ablation_markdown(rows: Sequence[dict], settings: Optional[dict] = None) -> 
         header += f"MEV masked the `{settings['mev_salience']}` entities (`--mev-salience`).\n\n"
     if (settings or {}).get("greedy_candidate"):
         header += "The first candidate of each step was the temperature-0 decode (`--greedy-candidate`).\n\n"
-    header += "| mode | episodes | SR | SPL | NE | OSR | nDTW | calls/dec | tokens/dec | s/dec | wall vs greedy |\n"
-    header += "|---|---|---|---|---|---|---|---|---|---|---|\n"
+    columns = ["mode", "episodes", *TABLE_KEYS, "calls/dec", "tokens/dec", "s/dec", "wall vs greedy"]
+    header += "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|\n"
     lines = []
     for r in rows:
         cost = r.get("cost_per_decision") or {}
