@@ -6,8 +6,8 @@ training labels. It is computed from the connectivity graph alone, never from a 
 
 - **stop** (``A``) when stopping here would succeed: R2R and RxR, the agent stands
   within 3 m (graph distance) of the goal, the reference path's last viewpoint;
-  REVERIE, it stands at a viewpoint from which the target object is annotated (the
-  benchmark's own success rule; see below);
+  REVERIE, it stands at a viewpoint from which the target object is annotated as
+  visible, with a box (the benchmark's own success rule; see below);
 - otherwise **every move that starts a shortest path to the goal**: the options whose
   edge length plus remaining distance equals the shortest distance from here (within
   1 mm). REVERIE's goal is the nearest viewpoint that sees the object.
@@ -16,8 +16,8 @@ When the observation leaves some neighbours out (``--avoid-revisits``) and none 
 remaining moves starts a shortest path, the teacher takes the moves that minimise edge
 length plus remaining distance: the best the agent can still do from here.
 
-REVERIE: a viewpoint within 3 m of the object-annotated one does not count as success
-(the benchmark scores the stop viewpoint's object list), so the teacher stops only where
+REVERIE: a viewpoint within 3 m of such a one does not count as success (the benchmark
+scores the boxes of the stop viewpoint's objects), so the teacher stops only where
 stopping succeeds.
 """
 
