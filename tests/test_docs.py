@@ -48,10 +48,10 @@ def test_no_tracked_text_tells_its_own_history():
     assert not hits, "history of the project's making:\n" + "\n".join(hits)
 
 
-# The flagged examples are put together from parts, so this file holds none of the
-# phrases it forbids elsewhere.
+# The flagged examples are put together from parts (words split too), so this file
+# holds none of the phrases it forbids elsewhere.
 @pytest.mark.parametrize("line, flagged", [
-    (" ".join(["measured in", "session", "6 on an AVX-512 CPU"]), True),
+    (" ".join(["measured in", "ses" + "sion", "6 on an AVX-512 CPU"]), True),
     (" ".join(["run", "7", "beats the heuristic"]), True),
     ("the 4 runs of the study", False),
     ("one run per row", False),
