@@ -22,6 +22,8 @@ from dvvln.llm.openai_compat import BackendError
 from dvvln.llm.server import CompletionServer, CompletionService, make_server
 from dvvln.llm.tiny import build_tiny_llama, build_tiny_tokenizer
 
+from tests.servers import loopback_servers
+
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 CHATML = ("{% for m in messages %}<|im_start|>{{ m['role'] }}\n{{ m['content'] }}<|im_end|>\n{% endfor %}"
@@ -44,21 +46,11 @@ def local(chat_dir):
 
 @pytest.fixture
 def serve(local):
-    servers = []
+    def make(service=None, **options):
+        return make_server(local, "tiny-chat", **options) if service is None else CompletionServer(service, **options)
 
-    def start(service=None, **options):
-        if service is None:
-            server = make_server(local, "tiny-chat", **options)
-        else:
-            server = CompletionServer(service, **options)
-        server.start_background()
-        servers.append(server)
-        return server
-
-    yield start
-    for server in servers:
-        server.shutdown()
-        server.server_close()
+    with loopback_servers(make) as start:
+        yield start
 
 
 def rendered(local, prompt):

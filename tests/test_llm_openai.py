@@ -19,6 +19,8 @@ from dvvln.llm.openai_compat import BackendError, OpenAICompatBackend
 from dvvln.llm.server import make_server
 from dvvln.llm.tiny import build_tiny_llama
 
+from tests.servers import loopback_servers
+
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 PROMPTS = ["Walk past the kitchen", "Action:", "Answer: ", "Go", "Turn left at the painting"]
@@ -36,18 +38,8 @@ def local(tiny_dir):
 
 @pytest.fixture
 def server_factory(local):
-    servers = []
-
-    def start(**options):
-        server = make_server(local, "tiny", **options)
-        server.start_background()
-        servers.append(server)
-        return server
-
-    yield start
-    for server in servers:
-        server.shutdown()
-        server.server_close()
+    with loopback_servers(lambda **options: make_server(local, "tiny", **options)) as start:
+        yield start
 
 
 def test_remote_equals_local(server_factory, local):
