@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import lzma
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
@@ -117,9 +118,13 @@ def load_r2r(path: Path | str) -> list[Episode]:
     ]
 
 
-def _open_text(path: Path):
+def open_text(path: Path | str):
+    """A text file, read through gzip or xz when its name ends in .gz or .xz."""
+    path = Path(path)
     if path.suffix == ".gz":
         return gzip.open(path, "rt", encoding="utf-8")
+    if path.suffix == ".xz":
+        return lzma.open(path, "rt", encoding="utf-8")
     return open(path, encoding="utf-8")
 
 
@@ -128,7 +133,7 @@ def load_rxr(path: Path | str, languages: Optional[Sequence[str]] = RXR_ENGLISH)
     path = Path(path)
     episodes = []
     keep = set(languages) if languages else None
-    with _open_text(path) as handle:
+    with open_text(path) as handle:
         for line_number, line in enumerate(handle, start=1):
             if not line.strip():
                 continue

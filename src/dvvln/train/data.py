@@ -11,9 +11,7 @@ resumed run see exactly the same data order as an uninterrupted one.
 
 from __future__ import annotations
 
-import gzip
 import json
-import lzma
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ from typing import Iterable, Optional, Sequence
 import torch
 
 from dvvln.agent.prompts import FINETUNE_TASKS, PRETRAIN_TASKS, TASKS, VERIFIER_TASKS
+from dvvln.env.datasets import open_text
 from dvvln.env.errors import DataFormatError
 from dvvln.env.observations import DEFAULT_OPTION_ORDER, OPTION_ORDERS
 
@@ -69,15 +68,6 @@ def records_option_order(records: Sequence[dict], source: Path | str) -> str:
                                   "one training set must use one order", file=source, record=where(record),
                                   field="option_order")
     return found[0] if found else DEFAULT_OPTION_ORDER
-
-
-def open_text(path: Path):
-    """A text file, read through xz or gzip when its name ends in .xz or .gz."""
-    if path.suffix == ".xz":
-        return lzma.open(path, "rt", encoding="utf-8")
-    if path.suffix == ".gz":
-        return gzip.open(path, "rt", encoding="utf-8")
-    return path.open(encoding="utf-8")
 
 
 def read_records(path: Path | str, tasks: Optional[Iterable[str]] = None, limit: Optional[int] = None) -> list[dict]:
