@@ -23,6 +23,7 @@ from dvvln.agent.prompts import PRETRAIN_TASKS
 from dvvln.train.budget import StepBudget
 from dvvln.train.checkpoint import write_text_atomic
 from dvvln.train.config import TrainConfig, command_line
+from dvvln.train.data import read_records
 from dvvln.train.trainer import TrainResult, train
 
 
@@ -125,6 +126,8 @@ def run_recipe(recipe: Recipe, train_file: Path, out: Path, device: str = "cuda"
     if not Path(train_file).is_file():
         raise FileNotFoundError(f"training file {train_file} does not exist (build it with: {recipe.labels})")
     log(f"recipe {recipe.name}: {recipe.summary}; {budget:.0f} s on {device}")
+    # read once for every stage (each takes its tasks): the labels are ~1 GB of JSON
+    records = read_records(train_file, tasks={task for stage in recipe.stages for task in stage.tasks})
     results: list[TrainResult] = []
     stages: list[dict] = []
     init: Optional[str] = None
@@ -133,7 +136,8 @@ def run_recipe(recipe: Recipe, train_file: Path, out: Path, device: str = "cuda"
         config = stage_config(recipe, stage, Path(train_file), out, device, model, init, limit, threads)
         begun = time.perf_counter()
         result = train(config, progress=progress, log=log,
-                       budget=StepBudget(started + budget * stage.share, max_epochs=recipe.max_epochs))
+                       budget=StepBudget(started + budget * stage.share, max_epochs=recipe.max_epochs),
+                       records=records)
         results.append(result)
         stages.append({
             "stage": stage.name, "tasks": list(stage.tasks), "steps": result.steps,

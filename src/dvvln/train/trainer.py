@@ -144,12 +144,16 @@ def train(
     log: Callable[[str], None] = print,
     stop_after: Optional[int] = None,
     budget: Optional[StepBudget] = None,
+    records: Optional[Sequence[dict]] = None,
 ) -> TrainResult:
     """Run (or resume) one training stage. ``stop_after`` abandons the run after that
     step without checkpointing it, as a crash would (used by tests). With ``budget``
     (train.budget) the step count is planned from the measured time of a step so that
     the run ends by the budget's deadline; the count is written into train_config.json
-    and the adapter, and ``--steps N`` reproduces it."""
+    and the adapter, and ``--steps N`` reproduces it.
+    ``records``: every record of ``config.train``, already read (the recipe reads
+    the file once for all its stages); they are filtered and cut exactly as
+    ``read_records(config.train, tasks, limit)`` would."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads:
@@ -158,7 +162,10 @@ def train(
         torch.set_num_threads(config.threads)
     _set_seed(config.seed)
     tasks = tasks_for(config.stage, config.tasks)
-    records = read_records(config.train, tasks=tasks, limit=config.limit)
+    if records is None:
+        records = read_records(config.train, tasks=tasks, limit=config.limit)
+    else:
+        records = [r for r in records if r["task"] in tasks][:config.limit]
     if not records:
         raise ValueError(f"{config.train}: no records for tasks {list(tasks)}")
     # what evaluation must know to build prompts the way training did
