@@ -25,7 +25,6 @@ from dvvln.agent.verification import SALIENCE_RULES
 from dvvln.env.data_root import resolve_data_root
 from dvvln.env.datasets import LOADERS
 from dvvln.env.observations import CAPTION_LAYOUTS, OPTION_ORDERS
-from dvvln.eval.budget import FLAGS as BUDGET_FLAGS
 from dvvln.eval.setup import AUTOCAST_MODES, BACKEND_KINDS, ENTITY_EXTRACTORS, EvalSettings, adapter_option_order
 
 DATA_HELP = "Data root (default: $DVVLN_DATA, else ../shared/data when it exists)."
@@ -117,10 +116,7 @@ def _shared(name: str, annotation: Any, flags: str, help: str, key: Optional[str
         default = getattr(_DEFAULTS.backend, key.split(".", 1)[1])
     else:
         default = getattr(_DEFAULTS, key)
-    panel = "Data" if key in ("data", "annotations", "dataset", "split", "limit") else (
-        "Backend" if key.startswith("backend.") else "Budget" if key in BUDGET_FLAGS else "Agent")
-    return SharedOption(name, key, annotation, typer.Option(default, *flags.split(), help=help, metavar=metavar,
-                                                            rich_help_panel=panel))
+    return SharedOption(name, key, annotation, typer.Option(default, *flags.split(), help=help, metavar=metavar))
 
 
 SHARED_OPTIONS: tuple[SharedOption, ...] = (
