@@ -196,6 +196,28 @@ def test_ablate_and_score_on_real_reverie(real_data, tiny_llama, tmp_path, versi
 
 @pytest.mark.realdata
 @pytest.mark.parametrize("version", ["v1", "v2"])
+def test_eval_then_score_on_real_reverie(real_data, tiny_llama, tmp_path, version, one_thread):
+    """The documented pair: `dvvln eval --dataset reverie --annotations FILE ...`, then
+    `dvvln score --dataset reverie` on its submission gives the run's own metrics."""
+    annotations = reverie_file(real_data, version)
+    out = tmp_path / "greedy"
+    result = CliRunner().invoke(app, ["eval", "--data", str(real_data), "--dataset", "reverie", "--annotations",
+                                      str(annotations), "--model", str(tiny_llama), "--selector", "greedy",
+                                      "--limit", "3", "--max-new-tokens", "6", "--out", str(out), "-q"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 3 and metrics["backend"].startswith("hf:")
+    scored = CliRunner().invoke(app, ["score", "--connectivity", str(real_data / "matterport" / "connectivity"),
+                                      "--annotations", str(annotations), "--preds", str(out / "submission.json"),
+                                      "--dataset", "reverie", "--partial", "--json", "--bootstrap", "20"])
+    assert scored.exit_code == 0, scored.output
+    again = json.loads(scored.output.strip().splitlines()[-1])
+    for key in ("SR", "OSR", "SPL", "TL", "NE"):
+        assert again[key] == pytest.approx(metrics[key])
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("version", ["v1", "v2"])
 @pytest.mark.parametrize("agent", ["oracle", "heuristic", "random"])
 def test_reference_agents_on_real_reverie(real_data, tmp_path, agent, version):
     out = tmp_path / "sub.json"
@@ -212,3 +234,31 @@ def test_reference_agents_on_real_reverie(real_data, tmp_path, agent, version):
         predictions = {s["instr_id"]: s["trajectory"] for s in submission}
         scores, _ = score_predictions(predictions, episodes, graphs, bbox, partial=True, bootstrap=0)
         assert [s.SR for s in scores] == [1.0, 1.0, 1.0] and all(s.SPL == pytest.approx(1.0) for s in scores)
+
+
+@pytest.mark.realdata
+def test_labels_on_real_reverie_train(real_data, tmp_path):
+    """`dvvln labels --dataset reverie` reads data_v2 train (v1 has no train file) with the
+    R2R label builder: every step labelled, the last one a stop, and MEV masks the goal."""
+    out = tmp_path / "labels.jsonl"
+    result = CliRunner().invoke(app, ["labels", "--data", str(real_data), "--dataset", "reverie", "--split", "train",
+                                      "--limit", "3", "--tasks", "cot", "--verifier", "--mev-mask", "landmark",
+                                      "--matcher", "lexical", "--option-order", "straight-first", "--out", str(out),
+                                      "-q"])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    episodes = load_reverie(real_data / "REVERIE" / "data_v2" / "REVERIE_train.json")
+    by_id = {e.episode_id: e for e in episodes[:3]}
+    cot = [r for r in records if r["task"] == "cot"]
+    assert {r["dataset"] for r in records} == {"reverie"} and {r["episode_id"] for r in cot} == set(by_id)
+    for episode_id, episode in by_id.items():
+        steps = sorted((r for r in cot if r["episode_id"] == episode_id), key=lambda r: r["step"])
+        assert [r["step"] for r in steps] == list(range(len(episode.reference_path)))  # every move, then the stop
+        assert steps[-1]["gt_letter"] == "A" and steps[-1]["target"].endswith("Action: A.")
+        assert all(r["target"].endswith(f"Action: {r['gt_letter']}.") for r in steps)
+    first = next(iter(by_id.values()))  # "Go to the laundryroom ... remove the leopard trinket from the shelf"
+    masked = {r["target"].strip() for r in records if r["task"] == "mev" and r["episode_id"] == first.episode_id}
+    assert {"laundryroom", "leopard trinket"} <= masked
+    for r in records:
+        if r["task"] == "mev":
+            assert MASK_TOKEN in r["prompt"]
