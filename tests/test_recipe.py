@@ -173,10 +173,12 @@ def test_recipe_on_a_tiny_slice_through_the_transport(caption_world, tiny_llama,
     assert all(torch.equal(planned[k], repeated[k]) for k in planned)
 
 
-def test_budget_seconds_needs_a_recipe(tmp_path):
-    result = CliRunner().invoke(app, ["train", "--train", str(tmp_path / "x.jsonl"), "--out", str(tmp_path / "o"),
-                                      "--budget-seconds", "10"])
-    assert result.exit_code == 2 and "--budget-seconds needs --recipe" in result.output
+def test_a_budget_without_a_recipe_refuses_a_fixed_length(tmp_path):
+    for extra in (["--steps", "5"], ["--epochs", "2"], ["--stage", "both"], []):
+        seconds = "0" if not extra else "10"
+        result = CliRunner().invoke(app, ["train", "--train", str(tmp_path / "x.jsonl"), "--out", str(tmp_path / "o"),
+                                          "--budget-seconds", seconds, *extra])
+        assert result.exit_code == 2 and "--budget-seconds plans the step count" in result.output, extra
     result = CliRunner().invoke(app, ["train", "--recipe", "nope", "--train", str(tmp_path / "x.jsonl"),
                                       "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "unknown recipe 'nope'" in result.output

@@ -86,9 +86,13 @@ def test_a_branch_never_sees_another_branch():
     assert mask[5, 4] and not mask[4, 5]
 
 
-def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path):
+WEIGHT_FILES = {"normbias": "adapter.safetensors", "lora": "adapter_model.safetensors", "full": "model.safetensors"}
+
+
+@pytest.mark.parametrize("method", sorted(WEIGHT_FILES))
+def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, method):
     """One optimizer step over the same records in one micro-batch: the same loss and,
-    after the step, the same weights; the run records that it packed."""
+    after the step, the same weights, for every method; the run records that it packed."""
     import json
 
     from safetensors.torch import load_file
@@ -103,10 +107,10 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path):
     for packing in (False, True):
         config = TrainConfig(train=str(path), out=str(tmp_path / f"packing-{packing}"), model=str(tiny_llama),
                              tasks=("cot", "tfv", "mev"), steps=1, lr=1e-2, warmup=0, batch_tokens=100_000,
-                             autocast="none", packing=packing)
+                             autocast="none", packing=packing, method=method, lora_r=4)
         results[packing] = train(config, progress=False, log=lambda *_: None)
     assert results[True].final_loss == pytest.approx(results[False].final_loss, rel=1e-5)
-    weights = [load_file(str(results[p].adapter / "adapter.safetensors")) for p in (False, True)]
+    weights = [load_file(str(results[p].adapter / WEIGHT_FILES[method])) for p in (False, True)]
     assert set(weights[0]) == set(weights[1])
     for name in weights[0]:
         assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-6), name

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import random
+import shutil
 from pathlib import Path
 
 import pytest
@@ -325,3 +326,65 @@ def test_embedded_model_bias_tuning_layout_and_one_step(tmp_path):
     grads = [p.grad for p in model.parameters() if p.requires_grad]
     assert all(g is not None for g in grads) and any(float(g.abs().sum()) > 0 for g in grads)
     assert all(p.grad is None for p in model.parameters() if not p.requires_grad)
+
+
+def test_full_fine_tuning_trains_every_parameter_reloads_resumes_and_merges(tiny_model, train_file, tmp_path):
+    from dvvln.llm import full
+    from dvvln.llm.hub import ModelLoadError
+    from dvvln.llm.loading import export_merged_model
+    from dvvln.train.trainer import train as run
+
+    base, tokenizer = load_causal_lm(tiny_model)
+    settings = dict(method="full", steps=5, lr=1e-3, save_every=2, autocast="none")
+    result = run(_config(tiny_model, train_file, tmp_path / "full", **settings), progress=False, log=lambda _: None)
+    assert result.trainable_parameters == sum(p.numel() for p in base.parameters())
+    changed = [n for n, p in result.model.named_parameters() if not torch.equal(p, base.get_parameter(n))]
+    assert len(changed) == len(list(result.model.named_parameters()))  # every tensor moved, matrices included
+    meta = json.loads((result.adapter / "adapter_config.json").read_text())
+    assert meta["method"] == "full" and meta["trainable_parameters"] == result.trainable_parameters
+    text = "Input: Instruction: Walk to the sofa.\nOutput:"
+    trained = _logits(result.model, result.tokenizer, text)
+    reloaded, tok = load_causal_lm(None, adapter=result.adapter)
+    assert torch.equal(trained, _logits(reloaded, tok, text))
+    assert not torch.allclose(trained, _logits(base, tokenizer, text), atol=1e-4)
+    # interrupted, then resumed: the same weights as the uninterrupted run
+    part = _config(tiny_model, train_file, tmp_path / "part", **settings)
+    run(part, progress=False, log=lambda _: None, stop_after=3)
+    resumed = run(_config(tiny_model, train_file, tmp_path / "part", resume=True, **settings),
+                  progress=False, log=lambda _: None)
+    a = load_file(str(result.adapter / full.WEIGHTS))
+    b = load_file(str(resumed.adapter / full.WEIGHTS))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # merged: a plain checkpoint with the same outputs
+    merged, tok = load_causal_lm(export_merged_model(None, result.adapter, tmp_path / "merged"))
+    assert torch.equal(trained, _logits(merged, tok, text))
+    # a file for another model is refused by name
+    from safetensors.torch import save_file
+
+    bad = tmp_path / "bad"
+    shutil.copytree(result.adapter, bad)
+    save_file({k: v for k, v in a.items() if "layers.0." not in k}, str(bad / full.WEIGHTS))
+    with pytest.raises(ModelLoadError, match="model.safetensors.*missing"):
+        load_causal_lm(None, adapter=bad)
+
+
+def test_a_time_budget_plans_the_steps_and_resume_keeps_them(tiny_model, train_file, tmp_path):
+    from typer.testing import CliRunner
+
+    from dvvln.cli import app
+
+    out = tmp_path / "budget"
+    args = ["train", "--train", str(train_file), "--out", str(out), "--model", str(tiny_model), "--budget-seconds",
+            "12", "--batch-tokens", "1024", "--save-every", "2", "--no-progress", "--autocast", "none", "--threads", "1"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "measured" in result.output and "tokens/s" in result.output
+    planned = json.loads((out / "train_config.json").read_text())["steps"]
+    line = next(l for l in result.output.splitlines() if l.startswith("measured"))
+    assert f"--steps {planned} reproduces" in line and planned >= 2
+    assert len([json.loads(l) for l in (out / "train_log.jsonl").read_text().splitlines()]) == planned
+    # resuming a finished budgeted run keeps its planned count (no new plan, nothing changes)
+    again = CliRunner().invoke(app, [*args, "--resume"])
+    assert again.exit_code == 0, again.output
+    assert f"budget: resuming the planned {planned:,} steps" in again.output
+    assert json.loads((out / "train_config.json").read_text())["steps"] == planned

@@ -101,7 +101,8 @@ def train(
     train_file: Path = typer.Option(..., "--train", help="Training JSONL written by `dvvln labels`."),
     out: Path = typer.Option(..., "--out", help="Run directory: checkpoints/, train_log.jsonl, adapter/ (the final adapter)."),
     val: Optional[Path] = typer.Option(None, "--val", help="Validation JSONL for the periodic validation loss."),
-    method: str = typer.Option("normbias", "--method", help="normbias (bias + norm tuning, the paper's) or lora (PEFT)."),
+    method: str = typer.Option("normbias", "--method", help="normbias (bias + norm tuning, the paper's), lora (PEFT) or full (every parameter; a 540 MB file for "
+                                "SmolLM2-135M, for comparisons)."),
     model: str = typer.Option("embedded", "--model", help="Base model: 'embedded' (SmolLM2-135M) or a directory / GGUF file."),
     stage: str = typer.Option("finetune", "--stage", help="pretrain (pred,vm,act), finetune (cot), verifier (tfv,mev), all, or both (pretrain then finetune)."),
     tasks: Optional[str] = typer.Option(None, "--tasks", help="Explicit comma list of record tasks, overriding --stage."),
@@ -142,8 +143,9 @@ def train(
         "stages, learning rates, batching and packing and plans its steps to --budget-seconds; of the options above "
         "only --train, --out, --model, --device, --limit, --threads and --progress apply."),
     budget_seconds: Optional[float] = typer.Option(
-        None, "--budget-seconds", help="With --recipe: wall-clock seconds for the whole run, model loads included "
-        "(default: the recipe's, 480 for r2r-full)."),
+        None, "--budget-seconds", help="Wall-clock seconds for the run, model loads included: the step count is "
+        "planned from the measured time of a step and recorded (--steps N reproduces it; --resume keeps it). With "
+        "--recipe: for the whole recipe (default: the recipe's, 480 for r2r-full)."),
 ) -> None:
     """Parameter-efficient training on CoT records: loss on target tokens only, AdamW with
     warm-up and cosine decay, checkpoints you can --resume, final adapter in OUT/adapter."""
@@ -164,9 +166,18 @@ def train(
             raise typer.Exit(2) from error
         typer.echo(f"adapter: {results[-1].adapter}")
         return
+    step_budget = None
     if budget_seconds is not None:
-        typer.echo("error: --budget-seconds needs --recipe", err=True)
-        raise typer.Exit(2)
+        import time
+
+        from dvvln.train.budget import StepBudget
+
+        if budget_seconds <= 0 or steps is not None or epochs is not None or stage == "both":
+            typer.echo("error: --budget-seconds plans the step count of one stage: give it without --steps, "
+                       "--epochs and --stage both, and positive", err=True)
+            raise typer.Exit(2)
+        # the deadline counts from here, so model loading and tokenizing are inside it
+        step_budget = StepBudget(time.perf_counter() + budget_seconds, max_epochs=1e9)
 
     if val_accuracy > 0 and val is not None:
         # refuse labels the accuracy report cannot read before training, not after
@@ -190,7 +201,7 @@ def train(
             max_resident_gb=max_resident_gb, packing=packing, command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [
-            run_train(config, progress=progress, log=typer.echo)
+            run_train(config, progress=progress, log=typer.echo, budget=step_budget)
         ]
     except (DataFormatError, ModelLoadError, FileNotFoundError, FileExistsError, ValueError) as error:
         typer.echo(f"error: {error}", err=True)

@@ -1,8 +1,9 @@
 """Adapter directories: ``adapter_config.json`` and the method that reads it.
 
-Two methods, one module each with the same shape (``apply``, ``trainable``, ``save``,
-``load``): :mod:`dvvln.llm.normbias` (``"method": "normbias"``) and :mod:`dvvln.llm.lora`
-(``"method": "lora"``, a PEFT directory). :func:`dvvln.llm.loading.load_causal_lm`
+Three methods, one module each with the same shape (``apply``, ``trainable``, ``save``,
+``load``): :mod:`dvvln.llm.normbias` (``"method": "normbias"``), :mod:`dvvln.llm.lora`
+(``"method": "lora"``, a PEFT directory) and :mod:`dvvln.llm.full` (``"method": "full"``,
+every parameter; for comparisons, too large to ship). :func:`dvvln.llm.loading.load_causal_lm`
 applies them, so training and inference load a tuned model the same way.
 """
 
@@ -12,10 +13,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from dvvln.llm import lora, normbias
+from dvvln.llm import full, lora, normbias
 from dvvln.llm.hub import ADAPTER_CONFIG, ModelLoadError
 
-METHODS = {"normbias": normbias, "lora": lora}
+METHODS = {"normbias": normbias, "lora": lora, "full": full}
 
 
 def read_adapter_config(adapter_dir: str | Path) -> dict[str, Any]:
@@ -38,7 +39,7 @@ def read_adapter_config(adapter_dir: str | Path) -> dict[str, Any]:
         method = "lora" if str(config["peft_type"]).upper() == "LORA" else str(config["peft_type"])
         config["method"] = method
     if method not in METHODS:
-        raise ModelLoadError(f"{path}: field 'method' is {method!r}; expected 'normbias' or 'lora'")
+        raise ModelLoadError(f"{path}: field 'method' is {method!r}; expected one of {', '.join(METHODS)}")
     if "base_model" not in config and "base_model_name_or_path" in config:
         config["base_model"] = config["base_model_name_or_path"]
     return config
@@ -47,7 +48,7 @@ def read_adapter_config(adapter_dir: str | Path) -> dict[str, Any]:
 
 
 def method_module(name: str):
-    """The module of adapter method ``name`` (``normbias`` or ``lora``)."""
+    """The module of adapter method ``name`` (``normbias``, ``lora`` or ``full``)."""
     if name not in METHODS:
         raise ValueError(f"unknown adapter method {name!r}: expected one of {', '.join(METHODS)}")
     return METHODS[name]

@@ -1,6 +1,6 @@
 """Trained adapters: what they record about their training, and saving/loading them.
 
-An adapter (normBias or LoRA, dvvln.llm) is written for every checkpoint and once at
+An adapter (normBias, LoRA or full, dvvln.llm) is written for every checkpoint and once at
 the end of a run. Beside the weights it records the run's resume key, seed, command
 and init adapter, and what evaluation must know to build prompts the way training
 did (``adapter_meta``).
@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE, tfv_prompt_style
-from dvvln.llm import lora, normbias
+from dvvln.llm import full, lora, normbias
 from dvvln.llm.hub import is_embedded_name
 from dvvln.train.config import TrainConfig
 from dvvln.train.data import records_option_order, tasks_for
@@ -54,6 +54,8 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
     base = base_model_ref(config)
     if config.method == "normbias":
         return normbias.save(model, out_dir, base, extra=meta)
+    if config.method == "full":
+        return full.save(model, out_dir, base, extra=meta)
     meta["trainable_parameters"] = lora.trainable(model)
     path = lora.save(model, out_dir, base, extra=meta)
     # Our metadata also lives in its own file, so PEFT tools that rewrite
@@ -65,5 +67,7 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
 def load_adapter_weights(model, adapter_dir: Path, method: str) -> None:
     if method == "normbias":
         normbias.load_weights(model, adapter_dir)
+    elif method == "full":
+        full.load_weights(model, adapter_dir)
     else:
         lora.load_weights(model, adapter_dir)

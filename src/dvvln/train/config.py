@@ -60,8 +60,8 @@ class TrainConfig:
     command: str = ""
 
     def __post_init__(self) -> None:
-        if self.method not in ("normbias", "lora"):
-            raise ValueError(f"unknown method {self.method!r}: expected normbias or lora")
+        if self.method not in ("normbias", "lora", "full"):
+            raise ValueError(f"unknown method {self.method!r}: expected normbias, lora or full")
         if self.autocast not in ("bf16", "none"):
             raise ValueError(f"unknown autocast {self.autocast!r}: expected bf16 or none")
         if self.steps is None and self.epochs is None:

@@ -26,13 +26,14 @@ from typing import Any, Callable, Optional, Sequence
 
 import torch
 
-from dvvln.llm import lora, normbias
+from dvvln.llm import full, lora, normbias
 from dvvln.llm.adapters import read_adapter_config
 from dvvln.llm.loading import load_causal_lm
 from dvvln.train.adapter import adapter_meta, save_adapter
 from dvvln.train.budget import StepBudget, time_micro_batches
 from dvvln.train.checkpoint import (
     FINAL_ADAPTER,
+    checkpoint_dirs,
     data_hash_for,
     resume_state,
     save_checkpoint,
@@ -85,6 +86,9 @@ def prepare_model(config: TrainConfig):
         model, tokenizer = load_causal_lm(model_path, adapter=config.init, dtype="fp32", device=config.device)
         normbias.apply(model)
         count = normbias.trainable(model)
+    elif config.method == "full":
+        model, tokenizer = load_causal_lm(model_path, adapter=config.init, dtype="fp32", device=config.device)
+        count = full.trainable(full.apply(model))
     else:
         model, tokenizer = load_causal_lm(model_path, adapter=None, dtype="fp32", device=config.device)
         if init_config is not None:
@@ -136,6 +140,16 @@ class _MicroBatches:
             index -= self.count(epoch)
             epoch += 1
         return self.epoch(epoch)[index]
+
+
+def planned_steps(out: Path) -> Optional[int]:
+    """The step count recorded in ``out/train_config.json`` by a run that planned it
+    (``--budget-seconds``), when such a run has checkpoints to resume; else None."""
+    path = out / "train_config.json"
+    if not checkpoint_dirs(out) or not path.is_file():
+        return None
+    steps = json.loads(path.read_text()).get("steps")
+    return int(steps) if steps else None
 
 
 def train(
@@ -200,7 +214,12 @@ def train(
     lengths = [len(u) for u in units]
     schedule = _MicroBatches(lengths, config)
     micro_per_epoch = schedule.per_epoch
-    if budget is not None and not config.resume:
+    planned = planned_steps(out) if budget is not None and config.resume else None
+    if planned is not None:
+        # a resumed budgeted run keeps the step count its first segment planned
+        config = replace(config, steps=planned)
+        log(f"budget: resuming the planned {planned:,} steps")
+    elif budget is not None:
         # time a few real micro-batches (gradients dropped, no optimizer step: the
         # weights are untouched), then fix the step count the time left allows
         seconds_per_micro, tokens_per_micro = time_micro_batches(micro_loss, schedule, model, budget.probe, config.device)
