@@ -7,6 +7,12 @@ use all of them): N cot, N tfv, N mev records, shuffled; plus a validation mix.
 sees new instructions; ``--first-step-share`` sets the share of cot records taken at an
 episode's first step, where a wrong move loses most episodes (by default the share is
 whatever the seeded sample gives, about the label file's own 17% on R2R).
+
+``--whole-steps N`` instead draws N steps (episode, step) and keeps every cot, tfv and
+mev record of each: the mix shared-prefix packing (``dvvln train --packing``) gains
+from, since a step's CoT and TFV records then train as one row.
+
+    python benchmarks/make_training_mix.py --train T.jsonl --val V.jsonl --out PREFIX --whole-steps 20000
 """
 
 from __future__ import annotations
@@ -32,8 +38,12 @@ def main() -> None:
     parser.add_argument("--exclude", nargs="*", default=[], help="mix files whose records are left out")
     parser.add_argument("--first-step-share", type=float, default=None,
                         help="share of the cot records drawn from episodes' first steps (0-1)")
+    parser.add_argument("--whole-steps", type=int, default=None,
+                        help="draw N steps and keep all their cot/tfv/mev records (instead of --cot/--tfv/--mev)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.whole_steps is not None and (args.whole_steps <= 0 or args.first_step_share is not None):
+        parser.error("--whole-steps must be positive and does not combine with --first-step-share")
     if args.first_step_share is not None and not 0.0 <= args.first_step_share <= 1.0:
         parser.error("--first-step-share must lie in [0, 1]")
     excluded = set()
@@ -53,7 +63,16 @@ def main() -> None:
                     (first_step_cot if record.get("step") == 0 else later_cot).append(line)
     rng = random.Random(args.seed)
     mix: list[str] = []
-    for task, count in (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev)):
+    if args.whole_steps is not None:
+        by_step: dict[tuple, list[str]] = {}
+        for line in (line for pool in by_task.values() for line in pool):
+            record = json.loads(line)
+            by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)
+        steps = sorted(by_step, key=repr)
+        for key in rng.sample(steps, min(args.whole_steps, len(steps))):
+            mix += by_step[key]
+    for task, count in (() if args.whole_steps is not None else
+                        (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev))):
         pool = by_task[task]
         if task == "cot" and args.first_step_share is not None:
             n_first = min(len(first_step_cot), round(count * args.first_step_share))

@@ -10,12 +10,15 @@ expert's option gives the masked entity the highest probability among all of the
 step's options, beside chance (the mean of 1 / options).
 
     python benchmarks/step_accuracy.py --labels runs/labels3/r2r_val_seen.jsonl --adapter r2r --limit 300 --verifiers
+    # 300 steps drawn across the scan-disjoint split, TFV only
+    python benchmarks/step_accuracy.py --labels runs/labels/holdout_sf.jsonl --adapter DIR --sample-steps 300 --verifiers --no-mev
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import random
 
 from dvvln.agent.parser import parse_entity_answer
 from dvvln.agent.prompts import normalize_entity
@@ -30,16 +33,31 @@ def main() -> None:
     parser.add_argument("--labels", required=True, help="labels JSONL with cot records (dvvln labels --tasks cot)")
     parser.add_argument("--adapter", default="none")
     parser.add_argument("--model", default=None)
-    parser.add_argument("--limit", type=int, default=300, help="first N cot records")
+    parser.add_argument("--limit", type=int, default=300, help="first N cot records (and N tfv, N mev)")
+    parser.add_argument("--sample-steps", type=int, default=None,
+                        help="instead of the first records: N steps drawn with --seed, with all their records")
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--verifiers", action="store_true", help="also score the TFV and MEV records")
+    parser.add_argument("--no-mev", action="store_true", help="with --verifiers: TFV only (MEV option ranking "
+                        "scores every option of a step, the slowest part)")
     args = parser.parse_args()
-    records = read_records(args.labels, tasks=("cot",), limit=args.limit)
+    if args.sample_steps is not None:
+        # a seeded draw of steps from the whole file, so the steps span its houses; every
+        # cot, tfv and mev record of a drawn step is kept (TFV pairs stay whole)
+        everything = read_records(args.labels, tasks=("cot", "tfv", "mev"))
+        key = lambda r: (r["episode_id"], r["step"], r.get("deviation"))  # noqa: E731
+        steps = sorted({key(r) for r in everything if r["task"] == "cot"}, key=repr)
+        drawn = set(random.Random(args.seed).sample(steps, min(args.sample_steps, len(steps))))
+        chosen = {task: [r for r in everything if r["task"] == task and key(r) in drawn] for task in ("cot", "tfv", "mev")}
+    else:
+        chosen = {task: read_records(args.labels, tasks=(task,), limit=args.limit) for task in ("cot", "tfv", "mev")}
+    records = chosen["cot"]
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     report = step_accuracy(backend, records)
     report = {k: v for k, v in report.items() if k != "examples"}
     if args.verifiers:
-        tfv = read_records(args.labels, tasks=("tfv",), limit=args.limit)
+        tfv = chosen["tfv"]
         p_true = [p for p, _ in score_choices(backend, [r["prompt"] for r in tfv], [[" True", " False"]] * len(tfv))]
         by_label = {True: [], False: []}
         for record, p in zip(tfv, p_true):
@@ -49,8 +67,9 @@ def main() -> None:
                                                  + sum(p <= 0.5 for p in by_label[False]) / max(1, len(by_label[False])))
         report["tfv_mean_p_true"] = {str(k): sum(v) / max(1, len(v)) for k, v in by_label.items()}
         report.update(tfv_pair_ranking(tfv, p_true))
+    if args.verifiers and not args.no_mev:
         # the expert's-action records only (labels built with --mev-mask landmark also hold wrong actions)
-        mev = [r for r in read_records(args.labels, tasks=("mev",), limit=args.limit) if r.get("label", True)]
+        mev = [r for r in chosen["mev"] if r.get("label", True)]
         answers = backend.generate([r["prompt"] for r in mev], max_new_tokens=8, stop=("\n",))
         exact = [normalize_entity(parse_entity_answer(a[0])) == normalize_entity(r["masked_entity"])
                  for r, a in zip(mev, answers)]

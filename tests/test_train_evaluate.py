@@ -109,6 +109,10 @@ def test_step_accuracy_reports_first_steps_apart():
     assert report["first_step_accuracy"] == 0.5  # C right on the first record, wrong on the last
     assert report["first_step_forward"] == 0.5  # the forward rule takes B at both first steps
     assert step_accuracy(backend, records[1:3])["first_step_accuracy"] is None
+    # where the expert moves: C at step 0 (the rule says B, the model takes C), B at step 1
+    # (the rule's letter; the model says B) and B at the last step (the model says C)
+    assert report["moves_forward_wrong"] == 1 and report["expert_move_where_forward_wrong"] == 1.0
+    assert report["moves_forward_right"] == 2 and report["missed_move_where_forward_right"] == 0.5
 
 
 def test_tfv_pair_ranking_counts_ordered_pairs_per_step_and_ties_as_half():

@@ -72,7 +72,11 @@ def step_accuracy(
 ) -> dict:
     """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``),
     also on episodes' first steps alone: on R2R the first move decides most episodes and
-    is the one the forward rule gets least often right. Every record needs the
+    is the one the forward rule gets least often right. Where the expert moves, it
+    splits the steps by the forward rule: ``expert_move_where_forward_wrong`` is how often
+    the model takes the expert's move where the rule would not (what only reading the
+    instruction gives), ``missed_move_where_forward_right`` how often it misses the move
+    where the rule would take it. Every record needs the
     ``forward`` field the label builder writes (older labels are refused: rebuild them
     with ``dvvln labels``)."""
     usable = [r for r in records if r.get("task") in ("cot", "act") and r.get("gt_letter")]
@@ -97,6 +101,11 @@ def step_accuracy(
     chance = sum(1.0 / max(1, int(r.get("n_options", 1))) for r in usable) / n
     forward = sum(forward_baseline(r) == r["gt_letter"] for r in usable) / n
     first = [(r, letter) for r, letter in zip(usable, letters) if r.get("step") == 0]
+    # where the expert moves: does the model take the move where the forward rule would
+    # not (reading the instruction), and miss it where the forward rule would take it?
+    moves = [(r, letter) for r, letter in zip(usable, letters) if r["gt_letter"] != "A"]
+    forward_wrong = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] != r["gt_letter"]]
+    forward_right = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] == r["gt_letter"]]
     return {
         "steps": n,
         "accuracy": correct / n,
@@ -107,6 +116,12 @@ def step_accuracy(
         "first_steps": len(first),
         "first_step_accuracy": sum(letter == r["gt_letter"] for r, letter in first) / len(first) if first else None,
         "first_step_forward": sum(forward_baseline(r) == r["gt_letter"] for r, _ in first) / len(first) if first else None,
+        "moves_forward_wrong": len(forward_wrong),
+        "expert_move_where_forward_wrong": (sum(letter == r["gt_letter"] for r, letter in forward_wrong)
+                                            / len(forward_wrong) if forward_wrong else None),
+        "moves_forward_right": len(forward_right),
+        "missed_move_where_forward_right": (sum(letter != r["gt_letter"] for r, letter in forward_right)
+                                            / len(forward_right) if forward_right else None),
         "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
                      for r, t in list(zip(usable, outputs))[:5]],
     }
