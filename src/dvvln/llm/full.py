@@ -11,14 +11,13 @@ compare capacity (docs/training.md), not to ship.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Optional
 
 import torch
 from torch import nn
 
-from dvvln.llm.hub import ADAPTER_CONFIG, ModelLoadError, atomic_directory
+from dvvln.llm.hub import ModelLoadError, copy_tensors, read_adapter_tensors, write_tensor_adapter
 
 WEIGHTS = "model.safetensors"
 
@@ -48,8 +47,6 @@ def _named_unique(model: nn.Module):
 
 def save(model: nn.Module, out_dir: str | Path, base_model: str, extra: Optional[dict[str, Any]] = None) -> Path:
     """Write every parameter and ``adapter_config.json`` atomically."""
-    from safetensors.torch import save_file
-
     tensors = {name: p.detach().to("cpu", torch.float32).contiguous() for name, p in _named_unique(model)}
     config = {
         "method": "full",
@@ -57,29 +54,14 @@ def save(model: nn.Module, out_dir: str | Path, base_model: str, extra: Optional
         "tensors": len(tensors),
         "trainable_parameters": int(sum(t.numel() for t in tensors.values())),
     }
-    if extra:
-        config.update(extra)
-    out_dir = Path(out_dir)
-    with atomic_directory(out_dir) as scratch:
-        save_file(tensors, str(scratch / WEIGHTS), metadata={"format": "pt"})
-        (scratch / ADAPTER_CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-    return out_dir
+    return write_tensor_adapter(out_dir, WEIGHTS, tensors, {**config, **(extra or {})})
 
 
 def load_weights(model: nn.Module, adapter_dir: str | Path) -> int:
     """Overwrite every parameter from ``model.safetensors``: the file must hold exactly
     the model's parameters (a tied one once), each with the model's shape. Returns the
     scalar count loaded."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    path = Path(adapter_dir) / WEIGHTS
-    if not path.is_file():
-        raise ModelLoadError(f"adapter {adapter_dir}: missing {WEIGHTS}")
-    try:
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError) as error:
-        raise ModelLoadError(f"{path}: unreadable safetensors file ({error})") from error
+    path, tensors = read_adapter_tensors(adapter_dir, WEIGHTS)
     expected = dict(_named_unique(model))
     missing = sorted(set(expected) - set(tensors))
     unknown = sorted(set(tensors) - set(expected))
@@ -90,17 +72,7 @@ def load_weights(model: nn.Module, adapter_dir: str | Path) -> int:
             + ("; " if missing and unknown else "")
             + (f"unknown {unknown[:3]}{' ...' if len(unknown) > 3 else ''}" if unknown else "")
             + " (is the adapter for another base model?)")
-    count = 0
-    with torch.no_grad():
-        for name, target in expected.items():
-            tensor = tensors[name]
-            if tuple(target.shape) != tuple(tensor.shape):
-                raise ModelLoadError(f"{path}: tensor {name!r} has shape {tuple(tensor.shape)}, the model "
-                                     f"expects {tuple(target.shape)}")
-            target.copy_(tensor.to(target.dtype))
-            count += tensor.numel()
-    return count
-
+    return copy_tensors(path, expected, tensors)
 
 
 def load(model: nn.Module, adapter_dir: str | Path) -> nn.Module:

@@ -216,3 +216,47 @@ def count_parameters(model: nn.Module) -> int:
         seen.add(id(param))
         total += param.numel()
     return total
+
+
+def write_tensor_adapter(out_dir: str | Path, weights: str, tensors: dict[str, torch.Tensor], config: dict) -> Path:
+    """Write an adapter directory atomically: ``weights`` (safetensors) and
+    ``adapter_config.json``; the shape of the normbias and full methods' folders."""
+    import json
+
+    from safetensors.torch import save_file
+
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as scratch:
+        save_file(tensors, str(scratch / weights), metadata={"format": "pt"})
+        (scratch / ADAPTER_CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    return out_dir
+
+
+def read_adapter_tensors(adapter_dir: str | Path, weights: str) -> tuple[Path, dict[str, torch.Tensor]]:
+    """``(path, tensors)`` of an adapter's safetensors file; a missing or unreadable
+    file is a ModelLoadError naming it."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(adapter_dir) / weights
+    if not path.is_file():
+        raise ModelLoadError(f"adapter {adapter_dir}: missing {weights}")
+    try:
+        return path, load_file(str(path))
+    except (SafetensorError, OSError) as error:
+        raise ModelLoadError(f"{path}: unreadable safetensors file ({error})") from error
+
+
+def copy_tensors(path: Path, targets: dict[str, nn.Parameter], tensors: dict[str, torch.Tensor]) -> int:
+    """Copy ``tensors[name]`` into each ``targets[name]`` after checking its shape (an
+    error names the file and the tensor); returns the scalars copied."""
+    count = 0
+    with torch.no_grad():
+        for name, target in targets.items():
+            tensor = tensors[name]
+            if tuple(target.shape) != tuple(tensor.shape):
+                raise ModelLoadError(f"{path}: tensor {name!r} has shape {tuple(tensor.shape)}, the model "
+                                     f"expects {tuple(target.shape)}")
+            target.copy_(tensor.to(target.dtype))
+            count += tensor.numel()
+    return count

@@ -9,14 +9,13 @@ module has the shape of every method here: :func:`apply`, :func:`trainable`,
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Optional
 
 import torch
 from torch import nn
 
-from dvvln.llm.hub import ADAPTER_CONFIG, ModelLoadError, atomic_directory
+from dvvln.llm.hub import ModelLoadError, copy_tensors, read_adapter_tensors, write_tensor_adapter
 
 WEIGHTS = "adapter.safetensors"
 ATTENTION_PROJECTIONS = ("q_proj", "k_proj", "v_proj", "o_proj")
@@ -98,8 +97,6 @@ def save(
 
     ``base_model`` is what :func:`load_causal_lm` loads when no model is given:
     a path, or "embedded" for the packaged SmolLM2."""
-    from safetensors.torch import save_file
-
     names = parameter_names(model)
     state = model.state_dict()
     tensors = {name: state[name].detach().to("cpu", torch.float32).contiguous() for name in names}
@@ -111,48 +108,21 @@ def save(
         "tensors": len(tensors),
         "trainable_parameters": int(sum(t.numel() for t in tensors.values())),
     }
-    if extra:
-        config.update(extra)
-    out_dir = Path(out_dir)
-    with atomic_directory(out_dir) as scratch:
-        save_file(tensors, str(scratch / WEIGHTS), metadata={"format": "pt"})
-        (scratch / ADAPTER_CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-    return out_dir
+    return write_tensor_adapter(out_dir, WEIGHTS, tensors, {**config, **(extra or {})})
 
 
 def load_weights(model: nn.Module, adapter_dir: str | Path) -> int:
     """Overwrite biases/norm weights from ``adapter.safetensors``; every tensor must
     name an existing parameter of the same shape. Returns the scalar count loaded."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    path = Path(adapter_dir) / WEIGHTS
-    if not path.is_file():
-        raise ModelLoadError(f"adapter {adapter_dir}: missing {WEIGHTS}")
-    try:
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError) as error:
-        raise ModelLoadError(f"{path}: unreadable safetensors file ({error})") from error
+    path, tensors = read_adapter_tensors(adapter_dir, WEIGHTS)
     params = dict(model.named_parameters())
-    count = 0
-    with torch.no_grad():
-        for name, tensor in tensors.items():
-            if name not in params:
-                raise ModelLoadError(
-                    f"{path}: tensor {name!r} does not name a parameter of "
-                    f"{type(model).__name__} (is the adapter for another base model?)"
-                )
-            target = params[name]
-            if tuple(target.shape) != tuple(tensor.shape):
-                raise ModelLoadError(
-                    f"{path}: tensor {name!r} has shape {tuple(tensor.shape)}, the model "
-                    f"expects {tuple(target.shape)}"
-                )
-            target.copy_(tensor.to(target.dtype))
-            count += tensor.numel()
-    return count
-
-
+    for name in tensors:
+        if name not in params:
+            raise ModelLoadError(
+                f"{path}: tensor {name!r} does not name a parameter of "
+                f"{type(model).__name__} (is the adapter for another base model?)"
+            )
+    return copy_tensors(path, {name: params[name] for name in tensors}, tensors)
 
 
 def load(model: nn.Module, adapter_dir: str | Path) -> nn.Module:
