@@ -5,7 +5,10 @@ TFV accuracy of p(True) > 0.5 (balanced over the True and False records) and MEV
 exact recovery of the masked entity under the expert's action. Selection only needs
 the verifiers to rank, so it also reports how often they rank the expert's option
 first: TFV, the share of (correct, wrong) candidate pairs of a step where the correct
-one has the higher p(True) (ties count half; 0.5 is no signal); MEV, how often the
+one has the higher p(True) (ties count half; 0.5 is no signal), beside verifiers that
+never read the instruction (True for the forward rule's letter only; with straight-first
+lettering, the order B, C, ... with stop last), which the forward prior alone lifts
+well above 0.5; MEV, how often the
 expert's option gives the masked entity the highest probability among all of the
 step's options, beside chance (the mean of 1 / options).
 
@@ -67,6 +70,13 @@ def main() -> None:
                                                  + sum(p <= 0.5 for p in by_label[False]) / max(1, len(by_label[False])))
         report["tfv_mean_p_true"] = {str(k): sum(v) / max(1, len(v)) for k, v in by_label.items()}
         report.update(tfv_pair_ranking(tfv, p_true))
+        # instruction-free verifiers on the same pairs: True for the forward rule's letter
+        # only, and (straight-first lettering) the order B, C, ... with stop last
+        forward_rule = [float(r["candidate_letter"] == r["forward"]) for r in tfv]
+        report["tfv_pair_ranking_forward_rule"] = tfv_pair_ranking(tfv, forward_rule)["tfv_pair_ranking"]
+        if tfv and all(r.get("option_order") == "straight-first" for r in tfv):
+            letter_order = [-99.0 if r["candidate_letter"] == "A" else -float(ord(r["candidate_letter"])) for r in tfv]
+            report["tfv_pair_ranking_letter_order"] = tfv_pair_ranking(tfv, letter_order)["tfv_pair_ranking"]
     if args.verifiers and not args.no_mev:
         # the expert's-action records only (labels built with --mev-mask landmark also hold wrong actions)
         mev = [r for r in chosen["mev"] if r.get("label", True)]
