@@ -101,7 +101,7 @@ def train(
     train_file: Path = typer.Option(..., "--train", help="Training JSONL written by `dvvln labels`."),
     out: Path = typer.Option(..., "--out", help="Run directory: checkpoints/, train_log.jsonl, adapter/ (the final adapter)."),
     val: Optional[Path] = typer.Option(None, "--val", help="Validation JSONL for the periodic validation loss."),
-    method: str = typer.Option("normbias", "--method", help="normbias (bias + norm tuning, the paper's), lora (PEFT) or full (every parameter; a 540 MB file for "
+    method: str = typer.Option("normbias", "--method", help="normbias (bias + norm tuning, the paper's), lora (PEFT) or full (every parameter; a file of about 540 MB for "
                                 "SmolLM2-135M, for comparisons)."),
     model: str = typer.Option("embedded", "--model", help="Base model: 'embedded' (SmolLM2-135M) or a directory / GGUF file."),
     stage: str = typer.Option("finetune", "--stage", help="pretrain (pred,vm,act), finetune (cot), verifier (tfv,mev), all, or both (pretrain then finetune)."),

@@ -1,4 +1,4 @@
-"""LoRA through PEFT, the other adapter method, with the same shape as
+"""LoRA through PEFT, one of the three adapter methods, with the same shape as
 :mod:`dvvln.llm.normbias`: :func:`apply`, :func:`trainable`, :func:`save`, :func:`load`.
 
 A LoRA adapter is a PEFT directory (``adapter_model.safetensors``); its

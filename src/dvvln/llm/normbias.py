@@ -1,4 +1,4 @@
-"""normBias: LLaMA2-Accessory style bias tuning, one of the two adapter methods.
+"""normBias: LLaMA2-Accessory style bias tuning, one of the three adapter methods.
 
 Zero-initialised biases on the attention q/k/v/o and MLP gate/up/down projections plus
 the norm weights are trained; ``adapter.safetensors`` holds exactly those tensors, named
