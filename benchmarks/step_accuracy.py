@@ -72,9 +72,12 @@ def main() -> None:
         report.update(tfv_pair_ranking(tfv, p_true))
         # instruction-free verifiers on the same pairs: True for the forward rule's letter
         # only, and (straight-first lettering) the order B, C, ... with stop last
-        forward_rule = [float(r["candidate_letter"] == r["forward"]) for r in tfv]
-        report["tfv_pair_ranking_forward_rule"] = tfv_pair_ranking(tfv, forward_rule)["tfv_pair_ranking"]
-        if tfv and all(r.get("option_order") == "straight-first" for r in tfv):
+        # (labels written before records carried candidate_letter and forward have neither)
+        lettered = bool(tfv) and all("candidate_letter" in r and "forward" in r for r in tfv)
+        if lettered:
+            forward_rule = [float(r["candidate_letter"] == r["forward"]) for r in tfv]
+            report["tfv_pair_ranking_forward_rule"] = tfv_pair_ranking(tfv, forward_rule)["tfv_pair_ranking"]
+        if lettered and all(r.get("option_order") == "straight-first" for r in tfv):
             letter_order = [-99.0 if r["candidate_letter"] == "A" else -float(ord(r["candidate_letter"])) for r in tfv]
             report["tfv_pair_ranking_letter_order"] = tfv_pair_ranking(tfv, letter_order)["tfv_pair_ranking"]
     if args.verifiers and not args.no_mev:
