@@ -51,6 +51,7 @@ def main() -> None:
         with open(path) as handle:
             excluded.update(record_key(json.loads(line)) for line in handle)
     by_task: dict[str, list[str]] = {"cot": [], "tfv": [], "mev": []}
+    by_step: dict[tuple, list[str]] = {}  # the records of each (episode, step, deviation), for --whole-steps
     first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
     later_cot: list[str] = []
     with open(args.train) as handle:
@@ -59,15 +60,12 @@ def main() -> None:
             task = record["task"]
             if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)
+                by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)
                 if task == "cot":
                     (first_step_cot if record.get("step") == 0 else later_cot).append(line)
     rng = random.Random(args.seed)
     mix: list[str] = []
     if args.whole_steps is not None:
-        by_step: dict[tuple, list[str]] = {}
-        for line in (line for pool in by_task.values() for line in pool):
-            record = json.loads(line)
-            by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)
         steps = sorted(by_step, key=repr)
         for key in rng.sample(steps, min(args.whole_steps, len(steps))):
             mix += by_step[key]

@@ -45,16 +45,16 @@ def main() -> None:
     parser.add_argument("--no-mev", action="store_true", help="with --verifiers: TFV only (MEV option ranking "
                         "scores every option of a step, the slowest part)")
     args = parser.parse_args()
+    everything = read_records(args.labels, tasks=("cot", "tfv", "mev"))  # the file is read once
     if args.sample_steps is not None:
         # a seeded draw of steps from the whole file, so the steps span its houses; every
         # cot, tfv and mev record of a drawn step is kept (TFV pairs stay whole)
-        everything = read_records(args.labels, tasks=("cot", "tfv", "mev"))
         key = lambda r: (r["episode_id"], r["step"], r.get("deviation"))  # noqa: E731
         steps = sorted({key(r) for r in everything if r["task"] == "cot"}, key=repr)
         drawn = set(random.Random(args.seed).sample(steps, min(args.sample_steps, len(steps))))
         chosen = {task: [r for r in everything if r["task"] == task and key(r) in drawn] for task in ("cot", "tfv", "mev")}
     else:
-        chosen = {task: read_records(args.labels, tasks=(task,), limit=args.limit) for task in ("cot", "tfv", "mev")}
+        chosen = {task: [r for r in everything if r["task"] == task][:args.limit] for task in ("cot", "tfv", "mev")}
     records = chosen["cot"]
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     report = step_accuracy(backend, records)
