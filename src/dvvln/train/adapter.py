@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from dvvln.agent.prompts import IN_CONTEXT_EXAMPLE, tfv_prompt_style
-from dvvln.llm import full, lora, normbias
+from dvvln.llm import lora
+from dvvln.llm.adapters import method_module
 from dvvln.llm.hub import is_embedded_name
 from dvvln.train.config import TrainConfig
 from dvvln.train.data import records_option_order, tasks_for
@@ -52,10 +53,8 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
     if extra:
         meta.update(extra)
     base = base_model_ref(config)
-    if config.method == "normbias":
-        return normbias.save(model, out_dir, base, extra=meta)
-    if config.method == "full":
-        return full.save(model, out_dir, base, extra=meta)
+    if config.method != "lora":
+        return method_module(config.method).save(model, out_dir, base, extra=meta)
     meta["trainable_parameters"] = lora.trainable(model)
     path = lora.save(model, out_dir, base, extra=meta)
     # Our metadata also lives in its own file, so PEFT tools that rewrite
@@ -65,9 +64,4 @@ def save_adapter(model, out_dir: Path, config: TrainConfig, extra: Optional[dict
 
 
 def load_adapter_weights(model, adapter_dir: Path, method: str) -> None:
-    if method == "normbias":
-        normbias.load_weights(model, adapter_dir)
-    elif method == "full":
-        full.load_weights(model, adapter_dir)
-    else:
-        lora.load_weights(model, adapter_dir)
+    method_module(method).load_weights(model, adapter_dir)
