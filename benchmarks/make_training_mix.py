@@ -8,9 +8,10 @@ sees new instructions; ``--first-step-share`` sets the share of cot records take
 episode's first step, where a wrong move loses most episodes (by default the share is
 whatever the seeded sample gives, about the label file's own 17% on R2R).
 
-``--whole-steps N`` instead draws N steps (episode, step) and keeps every cot, tfv and
-mev record of each: the mix shared-prefix packing (``dvvln train --packing``) gains
-from, since a step's CoT and TFV records then train as one row.
+``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
+record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
+and act for the pretraining stage): the mix shared-prefix packing (``dvvln train
+--packing``) gains from, since a step's records that share a prompt then train as one row.
 
     python benchmarks/make_training_mix.py --train T.jsonl --val V.jsonl --out PREFIX --whole-steps 20000
 """
@@ -40,8 +41,13 @@ def main() -> None:
                         help="share of the cot records drawn from episodes' first steps (0-1)")
     parser.add_argument("--whole-steps", type=int, default=None,
                         help="draw N steps and keep all their cot/tfv/mev records (instead of --cot/--tfv/--mev)")
+    parser.add_argument("--tasks", default="cot,tfv,mev",
+                        help="comma list of the record tasks kept (with --whole-steps, any of pred,vm,act,cot,tfv,mev)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    tasks = [task for task in args.tasks.split(",") if task]
+    if args.whole_steps is None and set(tasks) - {"cot", "tfv", "mev"}:
+        parser.error("--tasks beyond cot,tfv,mev needs --whole-steps (the per-task counts are --cot/--tfv/--mev)")
     if args.whole_steps is not None and (args.whole_steps <= 0 or args.first_step_share is not None):
         parser.error("--whole-steps must be positive and does not combine with --first-step-share")
     if args.first_step_share is not None and not 0.0 <= args.first_step_share <= 1.0:
@@ -50,7 +56,7 @@ def main() -> None:
     for path in args.exclude:
         with open(path) as handle:
             excluded.update(record_key(json.loads(line)) for line in handle)
-    by_task: dict[str, list[str]] = {"cot": [], "tfv": [], "mev": []}
+    by_task: dict[str, list[str]] = {task: [] for task in tasks}
     by_step: dict[tuple, list[str]] = {}  # the records of each (episode, step, deviation), for --whole-steps
     first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
     later_cot: list[str] = []
@@ -69,8 +75,9 @@ def main() -> None:
         steps = sorted(by_step, key=repr)
         for key in rng.sample(steps, min(args.whole_steps, len(steps))):
             mix += by_step[key]
-    for task, count in (() if args.whole_steps is not None else
-                        (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev))):
+    counts = {} if args.whole_steps is not None else {
+        task: count for task, count in (("cot", args.cot), ("tfv", args.tfv), ("mev", args.mev)) if task in by_task}
+    for task, count in counts.items():
         pool = by_task[task]
         if task == "cot" and args.first_step_share is not None:
             n_first = min(len(first_step_cot), round(count * args.first_step_share))

@@ -230,6 +230,33 @@ def test_resume_gives_the_same_final_weights(tiny_model, train_file, tmp_path):
     assert [r["loss"] for r in full.history] == [r["loss"] for r in resumed.history]
 
 
+def test_keep_every_keeps_the_checkpoints_of_a_learning_curve(tiny_model, train_file, tmp_path):
+    """--keep-every N keeps each checkpoint at a multiple of N beside the newest two, and
+    each kept adapter loads; without it only the newest two stay. The curve's points
+    count the tokens of earlier runs too."""
+    from dvvln.train.checkpoint import checkpoint_dirs, checkpoint_step, curve_points
+
+    for keep_every, expected in ((0, [8, 9]), (4, [4, 8, 9])):
+        out = tmp_path / f"keep{keep_every}"
+        train(_config(tiny_model, train_file, out, steps=9, batch_tokens=700, save_every=2, keep_every=keep_every),
+              progress=False, log=lambda _: None)
+        kept = checkpoint_dirs(out)
+        assert [checkpoint_step(path) for path in kept] == expected
+    model, _ = load_causal_lm(str(tiny_model), adapter=str(kept[0] / "adapter"))
+    assert json.loads((kept[0] / "adapter" / "adapter_config.json").read_text())["step"] == 4
+    with pytest.raises(ValueError, match="keep_every"):
+        _config(tiny_model, train_file, tmp_path / "bad", keep_every=-1)
+    tokens = {name: [json.loads(line)["tokens"] for line in (tmp_path / name / "train_log.jsonl").open()]
+              for name in ("keep0", "keep4")}
+    points = curve_points([tmp_path / "keep4", tmp_path / "keep0"])
+    assert [p["point"] for p in points] == ["keep4@4", "keep4@8", "keep4@final", "keep0@8", "keep0@final"]
+    assert [p["step"] for p in points] == [4, 8, 9, 8, 9]
+    first = sum(tokens["keep4"])
+    assert [p["tokens"] for p in points] == [sum(tokens["keep4"][:4]), sum(tokens["keep4"][:8]), first,
+                                             first + sum(tokens["keep0"][:8]), first + sum(tokens["keep0"])]
+    assert points[2]["adapter"] == str(tmp_path / "keep4" / "adapter")
+
+
 def test_a_memory_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tiny_model, train_file, tmp_path):
     """Over the limit, training stops right after a checkpoint (so nothing is lost);
     resuming without the limit ends with the uninterrupted run's weights."""

@@ -122,6 +122,8 @@ def train(
     seed: int = typer.Option(0, "--seed", help="Seed of data order and initialisation."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint in --out (same step, same data order)."),
     save_every: int = typer.Option(200, "--save-every", help="Checkpoint every N steps."),
+    keep_every: int = typer.Option(0, "--keep-every", help="Keep every checkpoint at a multiple of N steps (the "
+                                   "newest two are kept anyway): adapters for a learning curve. 0: none."),
     max_resident_gb: Optional[float] = typer.Option(
         None, "--max-resident-gb",
         help="Stop at the first checkpoint after the process holds more than this many GB, exiting with code 75; "
@@ -196,7 +198,8 @@ def train(
             init=str(init) if init else None, steps=steps, epochs=epochs, lr=lr, weight_decay=weight_decay,
             decay_1d=decay_1d, warmup=warmup, batching=batching, batch_tokens=batch_tokens,
             batch_size=batch_size, grad_accum=grad_accum, max_length=max_length, autocast=autocast,
-            seed=seed, resume=resume, save_every=save_every, eval_every=eval_every, val_limit=val_limit,
+            seed=seed, resume=resume, save_every=save_every, keep_every=keep_every, eval_every=eval_every,
+            val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
             max_resident_gb=max_resident_gb, packing=packing, command=command_line(),
         )

@@ -2,7 +2,8 @@
 
 A run folder holds ``checkpoints/step-XXXXXXXX/`` (adapter + optimizer + scheduler +
 RNG + step + loss history, each written atomically; the newest ``keep_checkpoints``
-are kept), ``train_log.jsonl`` and, once the run is complete, the final ``adapter/``.
+are kept, and every one at a multiple of ``keep_every`` for a learning curve),
+``train_log.jsonl`` and, once the run is complete, the final ``adapter/``.
 
 Resume restores the newest checkpoint after checking that the settings of the resume
 key and the training data are those it was written with; the loop then continues at the
@@ -43,7 +44,12 @@ def checkpoint_dirs(out: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     found = [p for p in folder.iterdir() if p.is_dir() and p.name.startswith("step-") and (p / STATE_FILE).is_file()]
-    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+    return sorted(found, key=checkpoint_step)
+
+
+def checkpoint_step(path: Path) -> int:
+    """The optimizer step of a checkpoint folder ``step-NNNNNNNN``."""
+    return int(Path(path).name.split("-")[1])
 
 
 def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int, history: list[dict], data_hash: str,
@@ -64,6 +70,8 @@ def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int,
         }
         torch.save(state, scratch / STATE_FILE)
     for old in checkpoint_dirs(Path(config.out))[: -max(1, config.keep_checkpoints)]:
+        if config.keep_every and checkpoint_step(old) % config.keep_every == 0:
+            continue
         shutil.rmtree(old, ignore_errors=True)
     return target
 
@@ -169,3 +177,30 @@ def stop_for_memory(config: TrainConfig, done: int, total_steps: int, log: Calla
             f"max_resident_gb={config.max_resident_gb:g}; rerun with --resume to continue")
         return True
     return False
+
+
+def curve_points(runs: Sequence[Path]) -> list[dict]:
+    """The points of a learning curve: every kept checkpoint and final adapter of ``runs``
+    (run folders in training order, e.g. a pretraining stage and the finetuning that
+    continued it), each named ``RUN@STEP`` or ``RUN@final``, with the training tokens
+    computed up to it, those of earlier runs included (``train_log.jsonl``)."""
+    points, before = [], 0
+    for run in map(Path, runs):
+        log = [json.loads(line) for line in (run / LOG_FILE).read_text().splitlines() if line.strip()]
+        tokens_at = {}
+        total = before
+        for row in log:
+            total += int(row.get("tokens", 0))
+            tokens_at[int(row["step"])] = total
+        for folder in checkpoint_dirs(run):
+            step = checkpoint_step(folder)
+            if step in tokens_at:
+                points.append({"point": f"{run.name}@{step}", "adapter": str(folder / "adapter"), "step": step,
+                               "tokens": tokens_at[step]})
+        if (run / FINAL_ADAPTER).is_dir() and log:
+            last = int(log[-1]["step"])
+            points = [p for p in points if p["point"] != f"{run.name}@{last}"]
+            points.append({"point": f"{run.name}@final", "adapter": str(run / FINAL_ADAPTER), "step": last,
+                           "tokens": tokens_at[last]})
+        before = total
+    return points

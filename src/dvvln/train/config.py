@@ -42,6 +42,9 @@ class TrainConfig:
     seed: int = 0
     save_every: int = 200
     keep_checkpoints: int = 2
+    #: also keep every checkpoint whose step is a multiple of this, for learning curves
+    #: (0: none; not part of the resume key)
+    keep_every: int = 0
     eval_every: int = 200
     val_limit: int = 256
     limit: Optional[int] = None
@@ -72,6 +75,8 @@ class TrainConfig:
             raise ValueError("epochs must be positive")
         if self.grad_accum < 1:
             raise ValueError("grad_accum must be >= 1")
+        if self.keep_every < 0:
+            raise ValueError(f"keep_every must be 0 (off) or positive, got {self.keep_every}")
         if self.max_resident_gb is not None and self.max_resident_gb <= 0:
             raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
         self.tasks = tuple(self.tasks)
