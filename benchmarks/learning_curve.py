@@ -46,10 +46,12 @@ def drawn_steps(labels: Path, n: int, seed: int) -> list[dict]:
     return [r for r in records if key(r) in drawn]
 
 
-def greedy_sr(adapter: str, split: str, episodes: int, folder: Path, threads: int) -> dict:
+def greedy_sr(adapter: str, split: str, episodes: int, folder: Path, threads: int, workers: int) -> dict:
     command = ["dvvln", "eval", "--split", split, "--selector", "greedy", "--adapter", adapter, "--limit",
                str(episodes), "--batch-episodes", str(min(episodes, 50)), "--seed", "0", "--threads", str(threads),
                "--out", str(folder), "--quiet"]
+    if workers > 1:  # shards of one run on a local Ray cluster: the same results as one process
+        command += ["--ray", "local", "--workers", str(workers)]
     subprocess.run(command, check=True)
     metrics = json.loads((folder / "metrics.json").read_text())
     return {"SR": metrics["SR"], "SR_CI": metrics.get("CI", {}).get("SR"), "episodes": metrics["episodes"],
@@ -85,6 +87,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50, help="greedy SR on the first N episodes (0: none)")
     parser.add_argument("--greedy-at", default=None, help="comma list of points (RUN@STEP, RUN@final) for greedy SR")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=1, help="greedy runs over N local Ray workers")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     out = Path(args.out)
@@ -110,10 +113,10 @@ def main() -> None:
                                                        "missed_move_where_forward_right")})
         if args.episodes and "SR" not in point and (greedy_at is None or point["point"] in greedy_at):
             folder = out / ("greedy-" + point["point"].replace("@", "-"))
-            point.update(greedy_sr(point["adapter"], args.split, args.episodes, folder, args.threads))
+            point.update(greedy_sr(point["adapter"], args.split, args.episodes, folder, args.threads, args.workers))
         write_json(curve_file, {"runs": args.runs, "labels": args.labels, "sample_steps": args.sample_steps,
                                 "seed": args.seed, "split": args.split, "episodes": args.episodes,
-                                "command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+                                "command": " ".join(["python", Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
                                 "points": points})
         sr = f"{point['SR']:.1f}" if "SR" in point else "-"
         print(f"{point['point']:>20}  {point['tokens'] / 1e6:6.3f}M tokens  step acc {point['step_accuracy']:5.1f}"
