@@ -6,12 +6,14 @@ step accuracy on labelled steps drawn with a seed (teacher forced, as
 
     python benchmarks/learning_curve.py --runs runs/long/pretrain runs/long/finetune \\
         --labels runs/labels/holdout_sf.jsonl --sample-steps 100 --split train-holdout --episodes 50 \\
-        --out runs/long/curve [--greedy-at finetune@80,finetune@final]
+        --out runs/long/curve [--greedy-at finetune@80,finetune@final] [--start r2r]
 
 A point is named ``RUN@STEP`` (``RUN@final`` for the run's adapter). Each point's greedy
 run is a ``dvvln eval`` folder under OUT (``greedy-RUN-STEP``), which resumes, and
 OUT/curve.json is rewritten after every measure, so a stopped curve picks up where it
 was; ``--greedy-at`` limits the greedy runs (the costly part) to the points it names.
+``--start ADAPTER`` adds the adapter the first run continued (``--init``) as the point
+``start`` at 0 tokens, so the curve shows what the runs changed.
 OUT/curve.png plots both measures against tokens.
 """
 
@@ -88,13 +90,15 @@ def main() -> None:
     parser.add_argument("--greedy-at", default=None, help="comma list of points (RUN@STEP, RUN@final) for greedy SR")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--workers", type=int, default=1, help="greedy runs over N local Ray workers")
+    parser.add_argument("--start", default=None, help="the adapter the first run continued: point 'start', 0 tokens")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     curve_file = out / "curve.json"
     done = {p["point"]: p for p in json.loads(curve_file.read_text())["points"]} if curve_file.is_file() else {}
-    points = [{**p, **done.get(p["point"], {})} for p in curve_points([Path(r) for r in args.runs])]
+    start = [{"point": "start", "adapter": args.start, "step": 0, "tokens": 0}] if args.start else []
+    points = [{**p, **done.get(p["point"], {})} for p in start + curve_points([Path(r) for r in args.runs])]
     greedy_at = None if args.greedy_at is None else set(args.greedy_at.split(","))
     steps = None
     from dvvln.eval.setup import make_backend
