@@ -112,6 +112,9 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, me
     assert results[True].final_loss == pytest.approx(results[False].final_loss, rel=1e-5)
     weights = [load_file(str(results[p].adapter / WEIGHT_FILES[method])) for p in (False, True)]
     assert set(weights[0]) == set(weights[1])
+    # Adam's first step is lr * g / (|g| + eps): where a gradient is near eps (1e-8), float
+    # rounding of it moves the step by up to a few 1e-4 of lr, so the weights are compared at
+    # 1e-3 of lr; a packing error flips or rescales whole steps (differences of order lr).
     for name in weights[0]:
-        assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-6), name
+        assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-3 * 1e-2), name
     assert json.loads((tmp_path / "packing-True" / "train_config.json").read_text())["packing"] is True
