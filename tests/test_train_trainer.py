@@ -255,6 +255,8 @@ def test_keep_every_keeps_the_checkpoints_of_a_learning_curve(tiny_model, train_
     assert [p["tokens"] for p in points] == [sum(tokens["keep4"][:4]), sum(tokens["keep4"][:8]), first,
                                              first + sum(tokens["keep0"][:8]), first + sum(tokens["keep0"])]
     assert points[2]["adapter"] == str(tmp_path / "keep4" / "adapter")
+    (tmp_path / "starting").mkdir()  # a later stage with no logged step yet: the curve so far
+    assert curve_points([tmp_path / "keep4", tmp_path / "starting"]) == points[:3]
 
 
 def test_a_memory_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tiny_model, train_file, tmp_path):

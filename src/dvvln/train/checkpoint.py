@@ -183,9 +183,12 @@ def curve_points(runs: Sequence[Path]) -> list[dict]:
     """The points of a learning curve: every kept checkpoint and final adapter of ``runs``
     (run folders in training order, e.g. a pretraining stage and the finetuning that
     continued it), each named ``RUN@STEP`` or ``RUN@final``, with the training tokens
-    computed up to it, those of earlier runs included (``train_log.jsonl``)."""
+    computed up to it, those of earlier runs included (``train_log.jsonl``). A run that
+    has not logged a step yet (a later stage still starting) adds no point."""
     points, before = [], 0
     for run in map(Path, runs):
+        if not (run / LOG_FILE).is_file():
+            continue
         log = [json.loads(line) for line in (run / LOG_FILE).read_text().splitlines() if line.strip()]
         tokens_at = {}
         total = before
