@@ -257,6 +257,10 @@ def test_keep_every_keeps_the_checkpoints_of_a_learning_curve(tiny_model, train_
     assert points[2]["adapter"] == str(tmp_path / "keep4" / "adapter")
     (tmp_path / "starting").mkdir()  # a later stage with no logged step yet: the curve so far
     assert curve_points([tmp_path / "keep4", tmp_path / "starting"]) == points[:3]
+    # a run still training: its newest checkpoint (step 9) will be replaced, so only 4 and 8 count
+    shutil.copytree(tmp_path / "keep4", tmp_path / "running")
+    shutil.rmtree(tmp_path / "running" / "adapter")
+    assert [p["point"] for p in curve_points([tmp_path / "running"])] == ["running@4", "running@8"]
 
 
 def test_a_memory_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tiny_model, train_file, tmp_path):

@@ -184,12 +184,16 @@ def curve_points(runs: Sequence[Path]) -> list[dict]:
     (run folders in training order, e.g. a pretraining stage and the finetuning that
     continued it), each named ``RUN@STEP`` or ``RUN@final``, with the training tokens
     computed up to it, those of earlier runs included (``train_log.jsonl``). A run that
-    has not logged a step yet (a later stage still starting) adds no point."""
+    has not logged a step yet (a later stage still starting) adds no point. A run with
+    ``keep_every`` (``train_config.json``) adds only the checkpoints that stay, those at
+    its multiples, not the newest two that the next checkpoints replace."""
     points, before = [], 0
     for run in map(Path, runs):
         if not (run / LOG_FILE).is_file():
             continue
         log = [json.loads(line) for line in (run / LOG_FILE).read_text().splitlines() if line.strip()]
+        config = run / "train_config.json"
+        keep_every = int(json.loads(config.read_text()).get("keep_every", 0)) if config.is_file() else 0
         tokens_at = {}
         total = before
         for row in log:
@@ -197,7 +201,7 @@ def curve_points(runs: Sequence[Path]) -> list[dict]:
             tokens_at[int(row["step"])] = total
         for folder in checkpoint_dirs(run):
             step = checkpoint_step(folder)
-            if step in tokens_at:
+            if step in tokens_at and (keep_every <= 0 or step % keep_every == 0):
                 points.append({"point": f"{run.name}@{step}", "adapter": str(folder / "adapter"), "step": step,
                                "tokens": tokens_at[step]})
         if (run / FINAL_ADAPTER).is_dir() and log:
