@@ -103,10 +103,10 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, me
     records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
     path = tmp_path / "train.jsonl"
     path.write_text("".join(json.dumps(r) + "\n" for r in records))
-    results = {}
+    results, lr = {}, 1e-2
     for packing in (False, True):
         config = TrainConfig(train=str(path), out=str(tmp_path / f"packing-{packing}"), model=str(tiny_llama),
-                             tasks=("cot", "tfv", "mev"), steps=1, lr=1e-2, warmup=0, batch_tokens=100_000,
+                             tasks=("cot", "tfv", "mev"), steps=1, lr=lr, warmup=0, batch_tokens=100_000,
                              autocast="none", packing=packing, method=method, lora_r=4)
         results[packing] = train(config, progress=False, log=lambda *_: None)
     assert results[True].final_loss == pytest.approx(results[False].final_loss, rel=1e-5)
@@ -116,5 +116,5 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, me
     # rounding of it moves the step by up to a few 1e-4 of lr, so the weights are compared at
     # 1e-3 of lr; a packing error flips or rescales whole steps (differences of order lr).
     for name in weights[0]:
-        assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-3 * 1e-2), name
+        assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-3 * lr), name
     assert json.loads((tmp_path / "packing-True" / "train_config.json").read_text())["packing"] is True

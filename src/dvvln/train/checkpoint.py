@@ -36,6 +36,7 @@ STATE_FILE = "trainer_state.pt"
 CHECKPOINTS = "checkpoints"
 FINAL_ADAPTER = "adapter"
 LOG_FILE = "train_log.jsonl"
+CONFIG_FILE = "train_config.json"
 
 
 def checkpoint_dirs(out: Path) -> list[Path]:
@@ -45,6 +46,17 @@ def checkpoint_dirs(out: Path) -> list[Path]:
         return []
     found = [p for p in folder.iterdir() if p.is_dir() and p.name.startswith("step-") and (p / STATE_FILE).is_file()]
     return sorted(found, key=checkpoint_step)
+
+
+def run_config(out: Path) -> dict:
+    """The settings a run recorded in ``out/train_config.json``; empty before it wrote them."""
+    path = Path(out) / CONFIG_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def kept_for_curve(step: int, keep_every: int) -> bool:
+    """Whether checkpoint ``step`` stays for a learning curve (``--keep-every``)."""
+    return keep_every > 0 and step % keep_every == 0
 
 
 def checkpoint_step(path: Path) -> int:
@@ -70,7 +82,7 @@ def save_checkpoint(model, optimizer, scheduler, config: TrainConfig, step: int,
         }
         torch.save(state, scratch / STATE_FILE)
     for old in checkpoint_dirs(Path(config.out))[: -max(1, config.keep_checkpoints)]:
-        if config.keep_every and checkpoint_step(old) % config.keep_every == 0:
+        if kept_for_curve(checkpoint_step(old), config.keep_every):
             continue
         shutil.rmtree(old, ignore_errors=True)
     return target
@@ -192,8 +204,7 @@ def curve_points(runs: Sequence[Path]) -> list[dict]:
         if not (run / LOG_FILE).is_file():
             continue
         log = [json.loads(line) for line in (run / LOG_FILE).read_text().splitlines() if line.strip()]
-        config = run / "train_config.json"
-        keep_every = int(json.loads(config.read_text()).get("keep_every", 0)) if config.is_file() else 0
+        keep_every = int(run_config(run).get("keep_every") or 0)
         tokens_at = {}
         total = before
         for row in log:
@@ -201,7 +212,7 @@ def curve_points(runs: Sequence[Path]) -> list[dict]:
             tokens_at[int(row["step"])] = total
         for folder in checkpoint_dirs(run):
             step = checkpoint_step(folder)
-            if step in tokens_at and (keep_every <= 0 or step % keep_every == 0):
+            if step in tokens_at and (keep_every <= 0 or kept_for_curve(step, keep_every)):
                 points.append({"point": f"{run.name}@{step}", "adapter": str(folder / "adapter"), "step": step,
                                "tokens": tokens_at[step]})
         if (run / FINAL_ADAPTER).is_dir() and log:

@@ -32,10 +32,12 @@ from dvvln.llm.loading import load_causal_lm
 from dvvln.train.adapter import adapter_meta, save_adapter
 from dvvln.train.budget import StepBudget, time_micro_batches
 from dvvln.train.checkpoint import (
+    CONFIG_FILE,
     FINAL_ADAPTER,
     checkpoint_dirs,
     data_hash_for,
     resume_state,
+    run_config,
     save_checkpoint,
     stop_for_memory,
     write_log,
@@ -145,10 +147,9 @@ class _MicroBatches:
 def planned_steps(out: Path) -> Optional[int]:
     """The step count recorded in ``out/train_config.json`` by a run that planned it
     (``--budget-seconds``), when such a run has checkpoints to resume; else None."""
-    path = out / "train_config.json"
-    if not checkpoint_dirs(out) or not path.is_file():
+    if not checkpoint_dirs(out):
         return None
-    steps = json.loads(path.read_text()).get("steps")
+    steps = run_config(out).get("steps")
     return int(steps) if steps else None
 
 
@@ -234,7 +235,7 @@ def train(
     # command that started it (the one to reproduce it with) and every segment's.
     meta["commands"] = [*earlier_commands, config.command]
     meta["command"] = meta["commands"][0]
-    write_text_atomic(out / "train_config.json", json.dumps(asdict(config), indent=2) + "\n")
+    write_text_atomic(out / CONFIG_FILE, json.dumps(asdict(config), indent=2) + "\n")
     log(
         f"{len(examples):,} examples ({', '.join(tasks)}), {micro_per_epoch:,} batches/epoch, "
         f"{total_steps:,} steps, grad_accum {config.grad_accum}"
