@@ -2,7 +2,7 @@
 against a naive fp32 loop, measured in the same process on the same examples.
 
     .venv/bin/python benchmarks/bench_train.py [--examples 48] [--episodes 40] [--ablate]
-    .venv/bin/python benchmarks/bench_train.py --packing [--steps 24] [--tfv-negatives 3]
+    .venv/bin/python benchmarks/bench_train.py --packing [--steps 24] [--tfv-negatives 3] [--row-tokens 512,0,1024]
 
 Examples are real CoT step records (R2R train via ../shared/data or $DVVLN_DATA, or a
 synthetic world passed with --data), built with `dvvln.train.labels`.
@@ -41,6 +41,7 @@ from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
 from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
 from dvvln.train.matching import LexicalMatcher
+from dvvln.train.config import PACKING_ROW_TOKENS
 from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
 
 
@@ -132,10 +133,10 @@ def measure(configs: list[Config]) -> None:
 class PackedConfig(Config):
     """The same records as shared-prefix rows (train.packing), batched under the same token budget."""
 
-    def __init__(self, name, model, tokenizer, records, *, autocast, batch_tokens):
+    def __init__(self, name, model, tokenizer, records, *, autocast, batch_tokens, row_tokens):
         self.name, self.model, self.autocast, self.target_head = name, model, autocast, True
         chosen, _ = tokenize_records(records, tokenizer, max_length=2048)
-        rows = pack_examples(records, chosen)
+        rows = pack_examples(records, chosen, row_tokens=row_tokens)
         lengths = [len(r) for r in rows]
         plan = plan_batches(lengths, seed=0, epoch=0, batching="bucket", batch_tokens=max(batch_tokens, max(lengths)),
                             max_batch_size=64)
@@ -188,15 +189,19 @@ def packing_main(args, root: Path) -> int:
     unpacked = Config("unpacked: bucketed, target head", model, tokenizer, records, batching="bucket",
                       autocast=autocast, target_head=True, examples=len(records), batch_size=8,
                       batch_tokens=args.batch_tokens)
-    packed = PackedConfig("packed: shared-prefix rows", model, tokenizer, records, autocast=autocast,
-                          batch_tokens=args.batch_tokens)
-    measure([unpacked, packed])
-    for config in (unpacked, packed):
+    caps = [int(c) for c in args.row_tokens.split(",")]
+    packed = [PackedConfig(f"packed: rows <= {cap} tokens", model, tokenizer, records, autocast=autocast,
+                           batch_tokens=args.batch_tokens, row_tokens=cap) for cap in caps]
+    measure([unpacked, *packed])
+    for config in (unpacked, *packed):
         r = config.result()
+        rows = f"{config.rows} rows" if hasattr(config, "rows") else f"{len(records)} records"
         print(f"{config.name:32s} {r['examples_s']:6.2f} records/s {r['tok_s']:6.0f} tok/s  {r['batches']} batches, "
-              f"mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
-    print(f"rows: {packed.rows} for {len(records)} records")
-    print(f"packed/unpacked records per second: {packed.result()['examples_s'] / unpacked.result()['examples_s']:.2f}")
+              f"{rows}, mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
+    baseline = unpacked.result()["examples_s"]
+    for cap, config in list(zip(caps, packed))[1:]:
+        print(f"rows <= {cap} tokens: packed/unpacked records per second: {config.result()['examples_s'] / baseline:.2f}")
+    print(f"packed/unpacked records per second: {packed[0].result()['examples_s'] / baseline:.2f}")
     return 0
 
 
@@ -213,6 +218,9 @@ def main() -> int:
                         help="instead: the current loop against shared-prefix packing on the same records")
     parser.add_argument("--steps", type=int, default=24, help="--packing: R2R steps whose records are trained on")
     parser.add_argument("--tfv-negatives", type=int, default=3, help="--packing: TFV False records per step")
+    parser.add_argument("--row-tokens", default=str(PACKING_ROW_TOKENS),
+                        help="--packing: longest packed row, or a comma list of them measured side by side "
+                             "(the last line is the first's ratio)")
     parser.add_argument("--autocast", choices=("auto", "on", "off"), default="auto",
                         help="--packing: bf16 autocast (auto: where the CPU has native bf16)")
     args = parser.parse_args()

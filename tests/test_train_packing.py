@@ -8,7 +8,7 @@ import torch
 from dvvln.agent import prompts
 from dvvln.train.data import collate, tokenize_records
 from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
-from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.packing import collate_packed, common_prefix, mask_kind_for, pack_examples, packed_loss_sum
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -54,9 +54,12 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
     records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
     examples, _ = tokenize_records(records, tokenizer, max_length=2048)
     rows = pack_examples(records, examples)
-    # per step: CoT and the three TFV records share the navigation prompt; MEV stands alone
-    assert sorted(len(r.members) for r in rows) == [1, 1, 4, 4]
-    assert sum(len(r) for r in rows) < 0.6 * sum(len(e) for e in examples)
+    # one episode: the two steps' CoT and TFV records share the task line and the
+    # instruction, each step's the navigation prompt; the two MEV records the masked
+    # instruction. Two rows, each a tree of several levels.
+    assert sorted(len(r.members) for r in rows) == [2, 8]
+    assert max(len(r.parents) for r in rows) > 8 and all(r.parents[0] == -1 for r in rows)
+    assert sum(len(r) for r in rows) < 0.4 * sum(len(e) for e in examples)
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
     decoder, head = model_parts(model)
     unpacked = _loss_and_grads(model, lambda: target_loss_sum(model, collate(examples, pad)))
@@ -70,20 +73,65 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
     # and the float (eager) mask gives the same loss
     eager = packed_loss_sum(model, collate_packed(rows, pad, "float"), decoder, head, autocast_context("none"))[0]
     assert float(eager.detach()) == pytest.approx(unpacked[0], rel=1e-5)
+    # rows capped below two steps: a step's cluster (CoT and TFV) is never split, so each
+    # step is a row, and each MEV record; still the same loss
+    capped = pack_examples(records, examples, row_tokens=max(len(e) for e in examples) + 2)
+    assert sorted(len(r.members) for r in capped) == [1, 1, 4, 4]
+    loss = packed_loss_sum(model, collate_packed(capped, pad), decoder, head, autocast_context("none"))[0]
+    assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5)
+    # the step layout (row_tokens 0): per step one row, the common beginning once and each
+    # record's whole remainder a branch; longer than the trees, the same loss
+    flat = pack_examples(records, examples, row_tokens=0)
+    assert sorted(len(r.members) for r in flat) == [1, 1, 4, 4]
+    for row in flat:
+        if len(row.members) > 1:
+            ids = [examples[m].input_ids for m in row.members]
+            shared = min(common_prefix(ids), min(len(i) for i in ids) - 1)
+            assert len(row) == shared + sum(len(i) - shared for i in ids) and len(row.parents) == 1 + len(ids)
+    assert sum(len(r) for r in flat) > sum(len(r) for r in capped)
+    loss = packed_loss_sum(model, collate_packed(flat, pad), decoder, head, autocast_context("none"))[0]
+    assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5)
 
 
-def test_a_branch_never_sees_another_branch():
+@pytest.mark.parametrize("row_tokens", [0, 1024])
+def test_a_branch_never_sees_another_branch(row_tokens):
     from dvvln.train.data import Example
 
     examples = [Example([1, 2, 3, 4, 5, 6], 4, "cot"), Example([1, 2, 3, 4, 7, 8, 9], 5, "tfv")]
     records = [{"episode_id": "e", "step": 0}, {"episode_id": "e", "step": 0}]
-    (row,) = pack_examples(records, examples, min_shared=4)
+    (row,) = pack_examples(records, examples, min_shared=4, row_tokens=row_tokens)
     assert row.input_ids == [1, 2, 3, 4, 5, 6, 7, 8, 9] and row.position_ids == [0, 1, 2, 3, 4, 5, 4, 5, 6]
     # targets: 5 and 6 of the first (from positions 3 and 4), 8 and 9 of the second (from 6 and 7)
     assert list(zip(row.sources, row.targets)) == [(3, 5), (4, 6), (6, 8), (7, 9)]
-    mask = collate_packed([row], 0)["attention_mask"][0, 0]
+    mask = collate_packed([row], 0, "bool")["attention_mask"][0, 0]
     assert mask[6, :4].all() and not mask[6, 4:6].any() and mask[6, 6]  # branch 2 sees the prefix, not branch 1
     assert mask[5, 4] and not mask[4, 5]
+
+
+def test_a_record_sees_only_the_nodes_on_its_path():
+    """Three records: two share [1..4, 5], the third only [1..4]. The tree is root [1..4],
+    then [5] with leaves [6] and [7], and the leaf [8, 9] beside it."""
+    from dvvln.train.data import Example
+
+    examples = [Example([1, 2, 3, 4, 5, 6], 4, "cot"), Example([1, 2, 3, 4, 5, 7], 4, "tfv"),
+                Example([1, 2, 3, 4, 8, 9], 4, "mev"), Example([1, 2, 3], 1, "act")]
+    records = [{"episode_id": "e", "step": s} for s in (0, 0, 1)] + [{"step": 0}]  # no episode: alone
+    rows = pack_examples(records, examples, min_shared=4)
+    assert [r.members for r in rows] == [[0, 1, 2], [3]]
+    row = rows[0]
+    assert row.input_ids == [1, 2, 3, 4, 5, 6, 7, 8, 9] and row.position_ids == [0, 1, 2, 3, 4, 5, 5, 4, 5]
+    assert row.node == [0, 0, 0, 0, 1, 2, 3, 4, 4] and row.parents == [-1, 0, 1, 1, 0]
+    # record 1 predicts 5 from 4 (row 3) and 7 from the shared 5 (row 4); record 2: 8 from 4, 9 from 8
+    assert list(zip(row.sources, row.targets)) == [(3, 5), (4, 6), (3, 5), (4, 7), (3, 8), (7, 9)]
+    masks = collate_packed(rows, 0, "bool")["attention_mask"][:, 0]
+    mask = masks[0]
+    assert mask[6, :5].all() and not mask[6, 5]  # leaf [7] sees root and [5], not its sibling [6]
+    assert mask[8, :4].all() and not mask[8, 4:7].any() and mask[8, 7] and mask[8, 8]
+    assert not masks[1, :3, 3:].any() and masks[1, 3:].any(dim=1).all()  # nobody attends to a pad; a pad to something
+    assert rows[1].parents == [-1] and rows[1].sources == [0, 1]
+    # a cap that cannot hold two steps: step 0's cluster stays whole (7 tokens), step 1 apart
+    assert [r.members for r in pack_examples(records, examples, min_shared=4, row_tokens=6)] == [[0, 1], [2], [3]]
+    assert [r.members for r in pack_examples(records, examples, min_shared=4, row_tokens=9)] == [[0, 1, 2], [3]]
 
 
 WEIGHT_FILES = {"normbias": "adapter.safetensors", "lora": "adapter_model.safetensors", "full": "model.safetensors"}
@@ -118,3 +166,37 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, me
     for name in weights[0]:
         assert torch.allclose(weights[0][name], weights[1][name], rtol=1e-4, atol=1e-3 * lr), name
     assert json.loads((tmp_path / "packing-True" / "train_config.json").read_text())["packing"] is True
+
+
+def test_the_row_cap_keys_a_packed_run_and_zero_keys_as_before():
+    """A packed run's rows depend on the cap, so resume checks it; the step layout (0) is
+    what a packed run's key without the field meant, so those runs resume as they were."""
+    from dvvln.train.config import PACKING_ROW_TOKENS, TrainConfig
+
+    base = {"train": "t.jsonl", "out": "o"}
+    assert "packing_row_tokens" not in TrainConfig(**base).resume_key()
+    assert "packing_row_tokens" not in TrainConfig(**base, packing=True, packing_row_tokens=0).resume_key()
+    assert TrainConfig(**base, packing=True).resume_key()["packing_row_tokens"] == PACKING_ROW_TOKENS
+    with pytest.raises(ValueError, match="packing_row_tokens"):
+        TrainConfig(**base, packing_row_tokens=-1)
+
+
+@pytest.mark.slow
+def test_packed_rows_give_the_unpacked_loss_on_the_embedded_model():
+    """SmolLM2-135M (grouped-query attention, 9 query and 3 key-value heads): two steps'
+    records packed as prefix trees give the loss they give one by one."""
+    from dvvln.llm.loading import load_causal_lm
+
+    model, tokenizer = load_causal_lm("embedded", dtype="fp32")
+    records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
+    examples, _ = tokenize_records(records, tokenizer, max_length=2048)
+    rows = pack_examples(records, examples)
+    assert sorted(len(r.members) for r in rows) == [2, 8]
+    decoder, head = model_parts(model)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+    with torch.no_grad():
+        packed = packed_loss_sum(model, collate_packed(rows, pad, mask_kind_for(model)), decoder, head,
+                                 autocast_context("none"))
+        unpacked = target_loss_sum(model, collate(examples, pad))
+    assert packed[1] == unpacked[1]
+    assert float(packed[0]) == pytest.approx(float(unpacked[0]), rel=1e-5)

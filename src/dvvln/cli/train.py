@@ -12,6 +12,7 @@ from typing import Optional
 import typer
 
 from dvvln.cli.common import EXIT_RESUME, DataOption, data_root_or_exit
+from dvvln.train.config import PACKING_ROW_TOKENS
 
 
 
@@ -138,8 +139,12 @@ def train(
     val_accuracy: int = typer.Option(0, "--val-accuracy", help="After training, greedy step accuracy on the first N cot/act records of --val."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     packing: bool = typer.Option(False, "--packing/--no-packing",
-                                 help="Shared-prefix packing: a step's records that share the navigation prompt (CoT, "
-                                      "TFV) train as one row with the prompt once; the same loss (docs/training.md)."),
+                                 help="Shared-prefix packing: records that begin alike (a step's CoT and TFV, an "
+                                      "episode's steps) train as one row, each shared beginning once; the same loss "
+                                      "(docs/training.md)."),
+    packing_row_tokens: int = typer.Option(PACKING_ROW_TOKENS, "--packing-row-tokens",
+                                           help="With --packing: the longest row, in tokens (0: one row per "
+                                                "step, its records as flat branches: the step layout)."),
     recipe: Optional[str] = typer.Option(
         None, "--recipe", help="A named recipe (r2r-full: the one-call GPU run, docs/training.md) that fixes the method, "
         "stages, learning rates, batching and packing and plans its steps to --budget-seconds; of the options above "
@@ -201,7 +206,8 @@ def train(
             seed=seed, resume=resume, save_every=save_every, keep_every=keep_every, eval_every=eval_every,
             val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
-            max_resident_gb=max_resident_gb, packing=packing, command=command_line(),
+            max_resident_gb=max_resident_gb, packing=packing, packing_row_tokens=packing_row_tokens,
+            command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [
             run_train(config, progress=progress, log=typer.echo, budget=step_budget)

@@ -11,6 +11,10 @@ import sys
 from dataclasses import asdict, dataclass
 from typing import Optional
 
+PACKING_ROW_TOKENS = 512
+"""Default longest packed row (train.packing): the clusters of one episode share a row up
+to this many tokens."""
+
 
 @dataclass
 class TrainConfig:
@@ -57,9 +61,12 @@ class TrainConfig:
     #: stop at the first checkpoint after the process holds more than this (GB); a
     #: later --resume continues bit for bit (not part of the resume key)
     max_resident_gb: Optional[float] = None
-    #: shared-prefix packing (train.packing): the records of a step that share the
-    #: navigation prompt train as one row; same loss, the prompt computed once
+    #: shared-prefix packing (train.packing): records that begin alike train as one
+    #: row, their prefix tree, each shared beginning computed once; the same loss
     packing: bool = False
+    #: with packing: the longest row; the clusters of one episode share a row up to it
+    #: (0: the step layout, one flat row per step's cluster)
+    packing_row_tokens: int = PACKING_ROW_TOKENS
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -77,6 +84,8 @@ class TrainConfig:
             raise ValueError("grad_accum must be >= 1")
         if self.keep_every < 0:
             raise ValueError(f"keep_every must be 0 (off) or positive, got {self.keep_every}")
+        if self.packing_row_tokens < 0:
+            raise ValueError(f"packing_row_tokens must be 0 (one row per step) or positive, got {self.packing_row_tokens}")
         if self.max_resident_gb is not None and self.max_resident_gb <= 0:
             raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
         self.tasks = tuple(self.tasks)
@@ -90,7 +99,10 @@ class TrainConfig:
             "limit", "lora_r", "lora_alpha", "lora_dropout", "packing",
         )
         data = asdict(self)
-        return {k: (list(data[k]) if isinstance(data[k], tuple) else data[k]) for k in keys}
+        key = {k: (list(data[k]) if isinstance(data[k], tuple) else data[k]) for k in keys}
+        if self.packing and self.packing_row_tokens:  # 0, the step layout, is what a key without it meant
+            key["packing_row_tokens"] = self.packing_row_tokens
+        return key
 
 
 def command_line() -> str:

@@ -1,28 +1,31 @@
-"""Shared-prefix packing: the records of one step that share the navigation prompt train
-as one sequence.
+"""Shared-prefix packing: records that begin with the same tokens train as one sequence,
+their common beginning computed once.
 
 Every label of a step repeats the same ~300-token navigation prompt: the CoT record's
-prompt is it, and each TFV record is it plus a candidate and the question. Unpacked,
-the trainer computes that prompt once per record. Packed, a row holds the shared
-prefix once, then each record's remainder as a **branch**:
+prompt is it, and each TFV record is it plus a candidate and the question. The steps of
+one episode share more: the task line and the instruction open every one of their
+prompts (the MEV records of an episode share theirs, with the instruction masked).
+Unpacked, the trainer computes all of it once per record. Packed, a row holds the
+records' **prefix tree**: each run of tokens that several records begin with appears
+once, as a node, and each record is a path from the root node to a leaf::
 
-    [ shared prefix | branch 1 | branch 2 | ... ]
+    [ task + instruction | step 0 observation | step 0 CoT | TFV True | TFV False | step 1 ... ]
 
-- a prefix token attends causally to the prefix;
-- a branch token attends to the whole prefix and to its own branch up to itself, never
-  to another branch (a block attention mask);
-- position ids restart after the prefix in every branch, so each branch sees exactly
-  the positions it has in its own unpacked sequence;
-- the loss covers each record's target tokens only. A record's first target token may
-  be predicted from the last prefix token (a CoT record's target follows its prompt),
-  so the loss gathers, for every target token, the hidden state of the position that
-  precedes it in that record's own sequence, wherever in the row it lies.
+- a token attends to the tokens of its own node up to itself and to every token of the
+  nodes above it on its path, never to a sibling branch (a tree attention mask);
+- position ids are each token's position in its own record, so each record sees
+  exactly the positions it has in its own unpacked sequence;
+- the loss covers each record's target tokens only, and for every target token gathers
+  the hidden state of the position that precedes it in that record's own sequence,
+  wherever in the row that lies (a CoT record's first target token is predicted from
+  the last token of a shared node).
 
 So the loss and its gradients equal the unpacked ones up to float rounding (tested).
-Records are grouped by (episode, step, deviation) and, within a step, by a common token
-prefix of at least ``min_shared`` tokens with the group's first record. Records with
-their own prompt (MEV's masked instruction, the pretraining tasks' task lines) become
-single-branch rows, batched under the token budget as before.
+A step's records that share the navigation prompt form a cluster, and the clusters of
+one episode that begin alike fill rows of at most ``row_tokens`` tokens (pack_examples).
+Longer rows share more, but attention runs over every pair of a row's tokens, masked or
+not. Records without an episode, or sharing nothing, are one-node rows batched under
+the token budget as before.
 """
 
 from __future__ import annotations
@@ -33,21 +36,20 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
+from dvvln.train.config import PACKING_ROW_TOKENS
 from dvvln.train.data import Example
 
 MIN_SHARED = 32
 """Tokens two records must share from the start to pack into one row."""
 
-PAD_BRANCH = -2
-PREFIX = -1
-
-
 @dataclass
 class PackedRow:
     input_ids: list[int]
     position_ids: list[int]
-    #: per token: PREFIX, or the index of the branch it belongs to
-    branch: list[int]
+    #: per token: the index of the tree node it belongs to
+    node: list[int]
+    #: per node: the index of its parent node (-1 for a root)
+    parents: list[int]
     #: for each supervised token: the row position whose hidden state predicts it, and its id
     sources: list[int] = field(default_factory=list)
     targets: list[int] = field(default_factory=list)
@@ -61,38 +63,67 @@ class PackedRow:
     def target_len(self) -> int:
         return len(self.targets)
 
+    def ancestors(self) -> torch.Tensor:
+        """(nodes, nodes) bool: [n, m] when m is n or above n on its path."""
+        count = len(self.parents)
+        table = torch.eye(count, dtype=torch.bool)
+        for n, parent in enumerate(self.parents):  # parents come before their children
+            if parent >= 0:
+                table[n] |= table[parent]
+        return table
 
-def common_prefix(sequences: Sequence[Sequence[int]]) -> int:
+
+def common_prefix(sequences: Sequence[Sequence[int]], start: int = 0) -> int:
+    """How many tokens from ``start`` on all sequences share (a binary search over
+    slice comparisons, which run in C)."""
     if not sequences:
         return 0
     first = sequences[0]
-    length = min(len(s) for s in sequences)
-    for i in range(length):
-        token = first[i]
-        if any(s[i] != token for s in sequences[1:]):
-            return i
-    return length
+    low, high = 0, min(len(s) for s in sequences) - start
+    while low < high:
+        mid = (low + high + 1) // 2
+        if all(s[start:start + mid] == first[start:start + mid] for s in sequences[1:]):
+            low = mid
+        else:
+            high = mid - 1
+    return max(low, 0)
 
 
-def pack(examples: Sequence[Example], members: Sequence[int]) -> PackedRow:
-    """One row from examples that share a prefix (a single example is a one-branch row)."""
-    chosen = [examples[i] for i in members]
-    shared = common_prefix([e.input_ids for e in chosen])
-    if len(chosen) > 1:
-        shared = min(shared, min(len(e) for e in chosen) - 1)  # every branch keeps at least one token
-    else:
-        shared = chosen[0].prompt_len
-    row = PackedRow(list(chosen[0].input_ids[:shared]), list(range(shared)), [PREFIX] * shared,
-                    members=list(members))
-    for b, example in enumerate(chosen):
-        start = len(row.input_ids)  # where this branch's first token sits in the row
-        tail = example.input_ids[shared:]
-        row.input_ids.extend(tail)
-        row.position_ids.extend(range(shared, shared + len(tail)))
-        row.branch.extend([b] * len(tail))
+def pack(examples: Sequence[Example], members: Sequence[int], flat: bool = False) -> PackedRow:
+    """One row holding the prefix tree of the given examples (one example: one node).
+    ``flat``: the step layout instead, the members' common beginning once (each keeps at
+    least one token of its own) and each member's remainder a branch of its own."""
+    row = PackedRow([], [], [], [], members=list(members))
+    #: per member: (row start, first depth, end depth) of each node on its path
+    paths: dict[int, list[tuple[int, int, int]]] = {m: [] for m in members}
+    pending = [(list(members), 0, -1)]  # (members below this node, depth it starts at, parent node)
+    while pending:  # depth first, so a node always follows its parent
+        group, depth, parent = pending.pop()
+        sequences = [examples[m].input_ids for m in group]
+        end = depth + common_prefix(sequences, depth)
+        if flat and parent == -1 and len(group) > 1:
+            end = min(end, min(len(s) for s in sequences) - 1)
+        elif flat and parent >= 0:
+            end = len(sequences[0])  # a branch is one record's whole remainder
+        node, start = len(row.parents), len(row.input_ids)
+        row.parents.append(parent)
+        row.input_ids.extend(sequences[0][depth:end])
+        row.position_ids.extend(range(depth, end))
+        row.node.extend([node] * (end - depth))
+        children: dict[int, list[int]] = {}
+        for m, sequence in zip(group, sequences):
+            paths[m].append((start, depth, end))
+            if len(sequence) > end:
+                children.setdefault(m if flat else sequence[end], []).append(m)
+        pending.extend((child, end, node) for child in reversed(list(children.values())))
+    for m in members:
+        example, path = examples[m], paths[m]
 
         def at(position: int) -> int:  # row index of the record's own position
-            return position if position < shared else start + position - shared
+            for start, depth, end in path:
+                if depth <= position < end:
+                    return start + position - depth
+            raise AssertionError("position outside the record's path")
 
         for t in range(max(example.prompt_len, 1), len(example)):
             row.sources.append(at(t - 1))
@@ -100,46 +131,80 @@ def pack(examples: Sequence[Example], members: Sequence[int]) -> PackedRow:
     return row
 
 
-def pack_examples(records: Sequence[dict], examples: Sequence[Example], min_shared: int = MIN_SHARED) -> list[PackedRow]:
-    """Rows for a whole training set: shared-prefix groups per step, the rest alone."""
-    groups: dict[tuple, list[list[int]]] = {}
-    order: list[tuple] = []
+def tree_tokens(examples: Sequence[Example], members: Sequence[int]) -> int:
+    """Tokens of the members' prefix tree: each record adds what lies past its longest
+    common beginning with those before it."""
+    total = 0
+    for k, index in enumerate(members):
+        ids = examples[index].input_ids
+        total += len(ids) - max((common_prefix([examples[m].input_ids, ids]) for m in members[:k]), default=0)
+    return total
+
+
+def pack_examples(records: Sequence[dict], examples: Sequence[Example], min_shared: int = MIN_SHARED,
+                  row_tokens: int = PACKING_ROW_TOKENS) -> list[PackedRow]:
+    """Rows for a whole training set, in two passes. First the records of one step
+    (episode, step, deviation) that begin alike (``min_shared`` tokens) form a cluster:
+    the navigation prompt's records, CoT and TFV. Then the clusters of one episode that
+    begin alike fill rows of at most ``row_tokens`` tokens, a cluster never split. A
+    cluster longer than that, and a record without an episode, is a row of its own.
+    ``row_tokens=0``: the step layout, each cluster a row of its own, flat (``pack``).
+    Rows follow the order in which their first steps first appear."""
+    steps: dict[tuple, list[list[int]]] = {}  # in order of first appearance
     for index, record in enumerate(records):
         if "episode_id" not in record or "step" not in record:
-            key = ("alone", index)
-        else:
-            key = (record["episode_id"], record["step"], record.get("deviation"))
-        if key not in groups:
-            groups[key] = []
-            order.append(key)
-        clusters = groups[key]
-        ids = examples[index].input_ids
-        for cluster in clusters:
-            head = examples[cluster[0]].input_ids
-            if common_prefix([head[:min_shared], ids[:min_shared]]) >= min_shared:
+            steps[("alone", index)] = [[index]]
+            continue
+        found = steps.setdefault((record["episode_id"], record["step"], record.get("deviation")), [])
+        for cluster in found:
+            if common_prefix([examples[cluster[0]].input_ids, examples[index].input_ids]) >= min_shared:
                 cluster.append(index)
                 break
         else:
-            clusters.append([index])
-    return [pack(examples, cluster) for key in order for cluster in groups[key]]
+            found.append([index])
+    clusters = [cluster for found in steps.values() for cluster in found]
+    if row_tokens == 0:
+        return [pack(examples, cluster, flat=True) for cluster in clusters]
+    # A cluster joining a row adds at most its own tree less what its first record shares
+    # with the row's first record (sharing more with another member only saves more), so
+    # a row's count is an upper bound of its length, found with one comparison a row.
+    open_rows: dict[object, list[list]] = {}  # episode -> [[members, tokens at most]]
+    rows: list[list[int]] = []
+    for cluster in clusters:
+        episode, size = records[cluster[0]].get("episode_id"), tree_tokens(examples, cluster)
+        best, most = None, min_shared - 1
+        for row in open_rows.get(episode, []) if episode is not None else []:
+            shared = common_prefix([examples[row[0][0]].input_ids, examples[cluster[0]].input_ids])
+            if shared > most and row[1] + size - shared <= row_tokens:
+                best, most = row, shared
+        if best is not None:
+            best[0].extend(cluster)
+            best[1] += size - most
+            continue
+        row = [list(cluster), size]
+        rows.append(row[0])
+        if episode is not None:
+            open_rows.setdefault(episode, []).append(row)
+    return [pack(examples, members) for members in rows]
 
 
 def collate_packed(rows: Sequence[PackedRow], pad_id: int, mask_kind: str = "bool") -> dict[str, torch.Tensor]:
-    """Right-padded rows with their block attention mask (batch, 1, L, L) and the
-    flattened (row, position) sources and targets of the loss."""
+    """Right-padded rows with their tree attention mask (batch, 1, L, L): boolean for
+    SDPA, additive float for eager attention; and the flattened (row, position) sources
+    and targets of the loss."""
     longest = max(len(r) for r in rows)
     ids = torch.full((len(rows), longest), pad_id, dtype=torch.long)
     positions = torch.zeros((len(rows), longest), dtype=torch.long)
-    branch = torch.full((len(rows), longest), PAD_BRANCH, dtype=torch.long)
+    allowed = torch.zeros((len(rows), longest, longest), dtype=torch.bool)
+    causal = torch.ones((longest, longest), dtype=torch.bool).tril()
     for i, row in enumerate(rows):
-        n = len(row)
+        n, node = len(row), torch.tensor(row.node, dtype=torch.long)
         ids[i, :n] = torch.tensor(row.input_ids)
         positions[i, :n] = torch.tensor(row.position_ids)
         positions[i, n:] = torch.arange(longest - n) + (row.position_ids[-1] + 1 if n else 0)
-        branch[i, :n] = torch.tensor(row.branch)
-    causal = torch.ones((longest, longest), dtype=torch.bool).tril()
-    same = (branch[:, :, None] == branch[:, None, :]) | (branch[:, None, :] == PREFIX)
-    allowed = (causal[None] & same)[:, None]  # pads attend to the prefix and to each other: never an empty row
+        allowed[i, :n, :n] = row.ancestors()[node[:, None], node[None, :]] & causal[:n, :n]
+        allowed[i, n:] = causal[n:]  # a pad attends to all before it: never an empty row, and nothing attends to it
+    allowed = allowed[:, None]
     if mask_kind == "float":
         mask = torch.zeros(allowed.shape, dtype=torch.float32).masked_fill(~allowed, torch.finfo(torch.float32).min)
     else:
@@ -152,7 +217,7 @@ def collate_packed(rows: Sequence[PackedRow], pad_id: int, mask_kind: str = "boo
 
 
 def mask_kind_for(model) -> str:
-    """SDPA takes a boolean mask; eager attention adds a float one."""
+    """For a dense mask: SDPA takes a boolean one; eager attention adds a float one."""
     base = model.get_base_model() if hasattr(model, "get_base_model") else model
     implementation = getattr(base.config, "_attn_implementation", "sdpa")
     return "bool" if implementation in ("sdpa", "flex_attention") else "float"

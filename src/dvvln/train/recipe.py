@@ -104,6 +104,7 @@ def reproduce_command(config: TrainConfig, steps: int) -> str:
              f"--method {config.method}", f"--tasks {','.join(config.tasks)}", f"--steps {steps}",
              f"--lr {config.lr:g}", f"--warmup {config.warmup:g}", f"--batch-tokens {config.batch_tokens}",
              f"--max-length {config.max_length}", f"--autocast {config.autocast}", f"--seed {config.seed}", "--packing",
+             f"--packing-row-tokens {config.packing_row_tokens}",
              f"--device {config.device}",
              f"--save-every {steps}", f"--eval-every {steps}"]
     if config.init:

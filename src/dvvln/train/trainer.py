@@ -196,7 +196,8 @@ def train(
         val_records = read_records(config.val, tasks=tasks, limit=config.val_limit)
         val_examples, _ = tokenize_records(val_records, tokenizer, config.max_length, source=config.val)
     # what a micro-batch is made of: examples, or shared-prefix rows of several
-    units: Sequence = pack_examples(records, examples) if config.packing else examples
+    units: Sequence = (pack_examples(records, examples, row_tokens=config.packing_row_tokens) if config.packing
+                       else examples)
     if config.packing:
         log(f"packing: {len(examples):,} records in {len(units):,} rows, "
             f"{sum(len(u) for u in units):,} tokens instead of {sum(len(e) for e in examples):,}")
