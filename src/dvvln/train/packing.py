@@ -42,6 +42,7 @@ from dvvln.train.data import Example
 MIN_SHARED = 32
 """Tokens two records must share from the start to pack into one row."""
 
+
 @dataclass
 class PackedRow:
     input_ids: list[int]
