@@ -53,10 +53,10 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
                 parameter.add_(0.05 * torch.randn_like(parameter))
     records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
     examples, _ = tokenize_records(records, tokenizer, max_length=2048)
-    rows = pack_examples(records, examples)
+    rows = pack_examples(records, examples, row_tokens=4096)
     # one episode: the two steps' CoT and TFV records share the task line and the
     # instruction, each step's the navigation prompt; the two MEV records the masked
-    # instruction. Two rows, each a tree of several levels.
+    # instruction. With room for it, two rows, each a tree of several levels.
     assert sorted(len(r.members) for r in rows) == [2, 8]
     assert max(len(r.parents) for r in rows) > 8 and all(r.parents[0] == -1 for r in rows)
     assert sum(len(r) for r in rows) < 0.4 * sum(len(e) for e in examples)
