@@ -8,6 +8,10 @@ sees new instructions; ``--first-step-share`` sets the share of cot records take
 episode's first step, where a wrong move loses most episodes (by default the share is
 whatever the seeded sample gives, about the label file's own 17% on R2R).
 
+``--on-path-only`` leaves out the off-path states (records with ``off_path: true``, from
+``dvvln labels --off-path``), so a twin mix without them can be drawn from the same file
+with the same seed and count.
+
 ``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
 record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
 and act for the pretraining stage): the mix shared-prefix packing (``dvvln train
@@ -43,6 +47,8 @@ def main() -> None:
                         help="draw N steps and keep all their cot/tfv/mev records (instead of --cot/--tfv/--mev)")
     parser.add_argument("--tasks", default="cot,tfv,mev",
                         help="comma list of the record tasks kept (with --whole-steps, any of pred,vm,act,cot,tfv,mev)")
+    parser.add_argument("--on-path-only", action="store_true",
+                        help="leave out the off-path states (records with off_path: true)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     tasks = [task for task in args.tasks.split(",") if task]
@@ -64,6 +70,8 @@ def main() -> None:
         for line in handle:
             record = json.loads(line)
             task = record["task"]
+            if args.on_path_only and record.get("off_path"):
+                continue
             if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)
                 by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)

@@ -15,6 +15,8 @@ step's options, beside chance (the mean of 1 / options).
     python benchmarks/step_accuracy.py --labels runs/labels3/r2r_val_seen.jsonl --adapter r2r --limit 300 --verifiers
     # 300 steps drawn across the scan-disjoint split, TFV only
     python benchmarks/step_accuracy.py --labels runs/labels/holdout_sf.jsonl --adapter DIR --sample-steps 300 --verifiers --no-mev
+    # only the off-path states of labels built with --off-path (recovery after a wrong move)
+    python benchmarks/step_accuracy.py --labels runs/labels/holdout_off.jsonl --adapter DIR --sample-steps 150 --states off
 """
 
 from __future__ import annotations
@@ -40,12 +42,17 @@ def main() -> None:
     parser.add_argument("--sample-steps", type=int, default=None,
                         help="instead of the first records: N steps drawn with --seed, with all their records")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--states", choices=("all", "on", "off"), default="all",
+                        help="keep all steps, only those on the reference path, or only the off-path ones "
+                        "(records with off_path: true, from dvvln labels --off-path)")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--verifiers", action="store_true", help="also score the TFV and MEV records")
     parser.add_argument("--no-mev", action="store_true", help="with --verifiers: TFV only (MEV option ranking "
                         "scores every option of a step, the slowest part)")
     args = parser.parse_args()
     everything = read_records(args.labels, tasks=("cot", "tfv", "mev"))  # the file is read once
+    if args.states != "all":
+        everything = [r for r in everything if bool(r.get("off_path")) == (args.states == "off")]
     if args.sample_steps is not None:
         # a seeded draw of steps from the whole file, so the steps span its houses; every
         # cot, tfv and mev record of a drawn step is kept (TFV pairs stay whole)

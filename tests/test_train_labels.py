@@ -378,3 +378,26 @@ def test_off_path_labels_follow_the_teacher_after_a_seeded_wrong_move(caption_wo
     assert again == records
     with pytest.raises(ValueError, match="off_path"):
         LabelConfig(off_path=-1)
+
+
+def test_training_mix_can_leave_out_the_off_path_states(caption_world, spacy_extractor, tmp_path):
+    import subprocess
+    import sys
+
+    episodes = load_episodes(caption_world, "r2r", "train")
+    config = LabelConfig(off_path=4, off_path_follow=2, seed=1, verifier=True)
+    labels = tmp_path / "labels.jsonl"
+    write_jsonl(_builder(caption_world, spacy_extractor, config=config).records(episodes), labels)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "make_training_mix.py"
+
+    def mix(*flags: str) -> list[dict]:
+        out = tmp_path / ("mix" + "".join(flags).replace("-", "_"))
+        subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
+                        "--whole-steps", "1000", "--seed", "3", *flags], check=True, capture_output=True)
+        return [json.loads(line) for line in open(f"{out}_train_mix.jsonl")]
+
+    every, on_path = mix(), mix("--on-path-only")
+    assert any(r.get("off_path") for r in every)
+    assert on_path and not any(r.get("off_path") for r in on_path)
+    key = lambda r: json.dumps(r, sort_keys=True)  # noqa: E731
+    assert sorted(map(key, on_path)) == sorted(key(r) for r in every if not r.get("off_path"))
