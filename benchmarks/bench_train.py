@@ -67,6 +67,7 @@ class Config:
                             batch_tokens=max(batch_tokens, max(lengths)), max_batch_size=64)
         self.batches = [collate([chosen[i] for i in b], tokenizer.pad_token_id) for b in plan]
         self.examples, self.mean_len = len(chosen), sum(lengths) / len(lengths)
+        self.layout = f"{len(chosen)} records"  # what one unit of its batches is
         self.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
         self.seconds = 0.0
         self.real = self.padded = 0
@@ -143,7 +144,7 @@ class PackedConfig(Config):
         kind = mask_kind_for(model)
         self.batches = [collate_packed([rows[i] for i in b], tokenizer.pad_token_id, kind) for b in plan]
         self.examples, self.mean_len = len(chosen), sum(lengths) / len(lengths)
-        self.rows = len(rows)
+        self.layout = f"{len(rows)} rows"
         self.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
         self.seconds = 0.0
         self.real = self.padded = 0
@@ -195,9 +196,8 @@ def packing_main(args, root: Path) -> int:
     measure([unpacked, *packed])
     for config in (unpacked, *packed):
         r = config.result()
-        rows = f"{config.rows} rows" if hasattr(config, "rows") else f"{len(records)} records"
         print(f"{config.name:32s} {r['examples_s']:6.2f} records/s {r['tok_s']:6.0f} tok/s  {r['batches']} batches, "
-              f"{rows}, mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
+              f"{config.layout}, mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
     baseline = unpacked.result()["examples_s"]
     for cap, config in list(zip(caps, packed))[1:]:
         print(f"rows <= {cap} tokens: packed/unpacked records per second: {config.result()['examples_s'] / baseline:.2f}")

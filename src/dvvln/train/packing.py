@@ -90,34 +90,27 @@ def common_prefix(sequences: Sequence[Sequence[int]], start: int = 0) -> int:
     return max(low, 0)
 
 
-def pack(examples: Sequence[Example], members: Sequence[int], flat: bool = False) -> PackedRow:
-    """One row holding the prefix tree of the given examples (one example: one node).
-    ``flat``: the step layout instead, the members' common beginning once (each keeps at
-    least one token of its own) and each member's remainder a branch of its own."""
-    row = PackedRow([], [], [], [], members=list(members))
-    #: per member: (row start, first depth, end depth) of each node on its path
-    paths: dict[int, list[tuple[int, int, int]]] = {m: [] for m in members}
-    pending = [(list(members), 0, -1)]  # (members below this node, depth it starts at, parent node)
-    while pending:  # depth first, so a node always follows its parent
-        group, depth, parent = pending.pop()
-        sequences = [examples[m].input_ids for m in group]
-        end = depth + common_prefix(sequences, depth)
-        if flat and parent == -1 and len(group) > 1:
-            end = min(end, min(len(s) for s in sequences) - 1)
-        elif flat and parent >= 0:
-            end = len(sequences[0])  # a branch is one record's whole remainder
-        node, start = len(row.parents), len(row.input_ids)
-        row.parents.append(parent)
-        row.input_ids.extend(sequences[0][depth:end])
-        row.position_ids.extend(range(depth, end))
-        row.node.extend([node] * (end - depth))
-        children: dict[int, list[int]] = {}
-        for m, sequence in zip(group, sequences):
-            paths[m].append((start, depth, end))
-            if len(sequence) > end:
-                children.setdefault(m if flat else sequence[end], []).append(m)
-        pending.extend((child, end, node) for child in reversed(list(children.values())))
-    for m in members:
+Paths = dict[int, list[tuple[int, int, int]]]
+"""Per member: (row start, first depth, end depth) of each node on its path."""
+
+
+def add_node(row: PackedRow, paths: Paths, group: Sequence[int], depth: int, end: int, parent: int,
+             tokens: Sequence[int]) -> int:
+    """Append the node holding positions ``depth:end`` of ``tokens``, shared by ``group``."""
+    node, start = len(row.parents), len(row.input_ids)
+    row.parents.append(parent)
+    row.input_ids.extend(tokens[depth:end])
+    row.position_ids.extend(range(depth, end))
+    row.node.extend([node] * (end - depth))
+    for m in group:
+        paths[m].append((start, depth, end))
+    return node
+
+
+def add_targets(row: PackedRow, examples: Sequence[Example], paths: Paths) -> PackedRow:
+    """Each member's target tokens, each gathered from the row index of the position
+    before it on that member's own path."""
+    for m in row.members:
         example, path = examples[m], paths[m]
 
         def at(position: int) -> int:  # row index of the record's own position
@@ -130,6 +123,40 @@ def pack(examples: Sequence[Example], members: Sequence[int], flat: bool = False
             row.sources.append(at(t - 1))
             row.targets.append(example.input_ids[t])
     return row
+
+
+def pack(examples: Sequence[Example], members: Sequence[int]) -> PackedRow:
+    """One row holding the prefix tree of the given examples (one example: one node)."""
+    row = PackedRow([], [], [], [], members=list(members))
+    paths: Paths = {m: [] for m in members}
+    pending = [(list(members), 0, -1)]  # (members below this node, depth it starts at, parent node)
+    while pending:  # depth first, so a node always follows its parent
+        group, depth, parent = pending.pop()
+        sequences = [examples[m].input_ids for m in group]
+        end = depth + common_prefix(sequences, depth)
+        node = add_node(row, paths, group, depth, end, parent, sequences[0])
+        children: dict[int, list[int]] = {}
+        for m, sequence in zip(group, sequences):
+            if len(sequence) > end:
+                children.setdefault(sequence[end], []).append(m)
+        pending.extend((child, end, node) for child in reversed(list(children.values())))
+    return add_targets(row, examples, paths)
+
+
+def pack_step(examples: Sequence[Example], members: Sequence[int]) -> PackedRow:
+    """The step layout: the members' common beginning once (each keeps at least one token
+    of its own), then each member's remainder as a branch of its own."""
+    row = PackedRow([], [], [], [], members=list(members))
+    paths: Paths = {m: [] for m in members}
+    sequences = [examples[m].input_ids for m in members]
+    end = common_prefix(sequences)
+    if len(members) > 1:
+        end = min(end, min(len(s) for s in sequences) - 1)
+    root = add_node(row, paths, members, 0, end, -1, sequences[0])
+    for m, sequence in zip(members, sequences):
+        if len(sequence) > end:
+            add_node(row, paths, [m], end, len(sequence), root, sequence)
+    return add_targets(row, examples, paths)
 
 
 def tree_tokens(examples: Sequence[Example], members: Sequence[int]) -> int:
@@ -149,7 +176,7 @@ def pack_examples(records: Sequence[dict], examples: Sequence[Example], min_shar
     the navigation prompt's records, CoT and TFV. Then the clusters of one episode that
     begin alike fill rows of at most ``row_tokens`` tokens, a cluster never split. A
     cluster longer than that, and a record without an episode, is a row of its own.
-    ``row_tokens=0``: the step layout, each cluster a row of its own, flat (``pack``).
+    ``row_tokens=0``: the step layout, each cluster a row of its own (``pack_step``).
     Rows follow the order in which their first steps first appear."""
     steps: dict[tuple, list[list[int]]] = {}  # in order of first appearance
     for index, record in enumerate(records):
@@ -165,7 +192,7 @@ def pack_examples(records: Sequence[dict], examples: Sequence[Example], min_shar
             found.append([index])
     clusters = [cluster for found in steps.values() for cluster in found]
     if row_tokens == 0:
-        return [pack(examples, cluster, flat=True) for cluster in clusters]
+        return [pack_step(examples, cluster) for cluster in clusters]
     # A cluster joining a row adds at most its own tree less what its first record shares
     # with the row's first record (sharing more with another member only saves more), so
     # a row's count is an upper bound of its length, found with one comparison a row.
