@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import subprocess
 import sys
 import tempfile
@@ -39,13 +38,11 @@ def write_json(path: Path, data) -> None:
 
 
 def drawn_steps(labels: Path, n: int, seed: int) -> list[dict]:
-    from dvvln.train.data import read_records
+    from dvvln.train.data import draw_steps, read_records, step_key
 
     records = read_records(labels, tasks=("cot",))
-    key = lambda r: (r["episode_id"], r["step"], r.get("deviation"))  # noqa: E731
-    steps = sorted({key(r) for r in records}, key=repr)
-    drawn = set(random.Random(seed).sample(steps, min(n, len(steps))))
-    return [r for r in records if key(r) in drawn]
+    drawn = draw_steps(records, n, seed)
+    return [r for r in records if step_key(r) in drawn]
 
 
 def greedy_sr(adapter: str, split: str, episodes: int, folder: Path, threads: int, workers: int) -> dict:

@@ -17,20 +17,22 @@ step's options, beside chance (the mean of 1 / options).
     python benchmarks/step_accuracy.py --labels runs/labels/holdout_sf.jsonl --adapter DIR --sample-steps 300 --verifiers --no-mev
     # only the off-path states of labels built with --off-path (recovery after a wrong move)
     python benchmarks/step_accuracy.py --labels runs/labels/holdout_off.jsonl --adapter DIR --sample-steps 150 --states off
+    # where the chain breaks: the model's own Prediction against the label's, and the
+    # accuracy when the label's Prediction is written for it
+    python benchmarks/step_accuracy.py --labels runs/labels/holdout_sf.jsonl --adapter DIR --sample-steps 100 --given-prediction
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import random
 
 from dvvln.agent.parser import parse_entity_answer
 from dvvln.agent.prompts import normalize_entity
 from dvvln.eval.setup import make_backend
 from dvvln.llm.choices import score_choices
-from dvvln.train.data import read_records
-from dvvln.train.evaluate import mev_option_ranking, step_accuracy, tfv_pair_ranking
+from dvvln.train.data import draw_steps, read_records, step_key
+from dvvln.train.evaluate import given_prediction, mev_option_ranking, step_accuracy, tfv_pair_ranking
 
 
 def main() -> None:
@@ -45,6 +47,9 @@ def main() -> None:
     parser.add_argument("--states", choices=("all", "on", "off"), default="all",
                         help="keep all steps, only those on the reference path, or only the off-path ones "
                         "(records with off_path: true, from dvvln labels --off-path)")
+    parser.add_argument("--given-prediction", action="store_true",
+                        help="also: how often the model's Prediction is the label's, and its step accuracy when "
+                        "the label's Prediction is written for it (where the chain breaks)")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--verifiers", action="store_true", help="also score the TFV and MEV records")
     parser.add_argument("--no-mev", action="store_true", help="with --verifiers: TFV only (MEV option ranking "
@@ -56,16 +61,17 @@ def main() -> None:
     if args.sample_steps is not None:
         # a seeded draw of steps from the whole file, so the steps span its houses; every
         # cot, tfv and mev record of a drawn step is kept (TFV pairs stay whole)
-        key = lambda r: (r["episode_id"], r["step"], r.get("deviation"))  # noqa: E731
-        steps = sorted({key(r) for r in everything if r["task"] == "cot"}, key=repr)
-        drawn = set(random.Random(args.seed).sample(steps, min(args.sample_steps, len(steps))))
-        chosen = {task: [r for r in everything if r["task"] == task and key(r) in drawn] for task in ("cot", "tfv", "mev")}
+        drawn = draw_steps(everything, args.sample_steps, args.seed)
+        chosen = {task: [r for r in everything if r["task"] == task and step_key(r) in drawn]
+                  for task in ("cot", "tfv", "mev")}
     else:
         chosen = {task: [r for r in everything if r["task"] == task][:args.limit] for task in ("cot", "tfv", "mev")}
     records = chosen["cot"]
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
     report = step_accuracy(backend, records)
     report = {k: v for k, v in report.items() if k != "examples"}
+    if args.given_prediction:
+        report["chain"] = given_prediction(backend, records)
     if args.verifiers:
         tfv = chosen["tfv"]
         p_true = [p for p, _ in score_choices(backend, [r["prompt"] for r in tfv], [[" True", " False"]] * len(tfv))]

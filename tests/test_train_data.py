@@ -8,7 +8,8 @@ import pytest
 
 from dvvln.env.errors import DataFormatError
 from dvvln.llm.tiny import build_tiny_tokenizer
-from dvvln.train.data import IGNORE_INDEX, collate, plan_batches, read_records, tasks_for, tokenize_records
+from dvvln.train.data import (IGNORE_INDEX, collate, draw_steps, plan_batches, read_records, step_key, tasks_for,
+                              tokenize_records)
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +36,25 @@ def test_read_records_filters_tasks_and_names_bad_fields(tmp_path):
         read_records(broken)
     with pytest.raises(ValueError, match="unknown stage"):
         tasks_for("warmup")
+
+
+def test_a_step_draw_depends_on_the_cot_states_and_the_seed_only():
+    # 12 episodes, 3 steps each, on the path and after one deviation; every state has
+    # a cot record and two verifier records
+    states = [(f"{e}_0", s, d) for e in range(12) for s in range(3) for d in (None, 0)]
+    records = [{"task": task, "episode_id": e, "step": s, **({} if d is None else {"deviation": d})}
+               for e, s, d in states for task in ("cot", "tfv", "tfv")]
+    drawn = draw_steps(records, 10, seed=3)
+    assert len(drawn) == 10 and drawn <= set(states)
+    # the verifier records and the file's order change nothing: two benchmarks, one reading
+    # only the cot records, score the same states
+    cot_only = [r for r in reversed(records) if r["task"] == "cot"]
+    assert draw_steps(cot_only, 10, seed=3) == drawn
+    assert draw_steps(records, 10, seed=4) != drawn
+    assert {step_key(r) for r in records if r.get("deviation") == 0} & drawn  # off-path states are states too
+    assert draw_steps(records, 500, seed=3) == set(states)  # more than there are: all of them
+    # a state with no cot record is never drawn
+    assert draw_steps([{"task": "tfv", "episode_id": "x", "step": 0}], 5, seed=0) == set()
 
 
 def test_loss_mask_covers_exactly_the_target_tokens(tokenizer):

@@ -11,7 +11,8 @@ from dvvln.agent import prompts
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama
 from dvvln.train.config import TrainConfig
-from dvvln.train.evaluate import forward_baseline, mev_option_ranking, read_letter, step_accuracy, tfv_pair_ranking
+from dvvln.train.evaluate import (forward_baseline, given_prediction, mev_option_ranking, read_letter, step_accuracy,
+                                  tfv_pair_ranking)
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import train
 
@@ -113,6 +114,39 @@ def test_step_accuracy_reports_first_steps_apart():
     # (the rule's letter; the model says B) and B at the last step (the model says C)
     assert report["moves_forward_wrong"] == 1 and report["expert_move_where_forward_wrong"] == 1.0
     assert report["moves_forward_right"] == 2 and report["missed_move_where_forward_right"] == 0.5
+
+
+def test_given_prediction_tells_the_landmark_from_the_match():
+    from dvvln.llm.scripted import ScriptedBackend
+
+    # the model names the sofa and takes the forward letter B; once told the landmark
+    # (the prompt then ends with the label's "Prediction: X. View match:") it matches C
+    # for the sofa, B for the hall and nothing for the lamp
+    backend = ScriptedBackend.from_rules([
+        (r"(?i)sofa\. View match:$", " C supports the prediction. Action: C."),
+        (r"hall\. View match:$", " B supports the prediction. Action: B."),
+        (r"lamp\. View match:$", " none."),
+        ("", " Prediction: sofa. View match: B supports the prediction. Action: B."),
+    ])
+
+    def record(step, gt, landmark, target=None):
+        return {"task": "cot", "episode_id": "1", "step": step, "gt_letter": gt, "n_options": 4, "forward": "B",
+                "prompt": f"Input: step {step}\nOutput:",
+                "target": target or f" Prediction: {landmark}. View match: {gt} supports the prediction. Action: {gt}."}
+
+    records = [record(0, "C", "Sofa"), record(1, "C", "sofa"), record(2, "B", "hall"), record(3, "D", "lamp"),
+               record(4, "B", None, target=" Action: B.")]
+    report = given_prediction(backend, records)
+    assert report["steps"] == 4 and report["skipped"] == 1  # no Prediction in the last target
+    assert report["own_prediction_is_the_label"] == 0.5  # "Sofa" is "sofa" once normalised
+    assert report["accuracy_where_own_prediction_right"] == 0.0  # B where the expert takes C
+    assert report["accuracy_where_own_prediction_wrong"] == 0.5  # B right at the hall, wrong at the lamp
+    assert report["accuracy_given_prediction"] == 0.75
+    split = report["given_prediction"]
+    assert split["moves_forward_wrong"] == 3 and split["expert_move_where_forward_wrong"] == 2 / 3
+    assert split["moves_forward_right"] == 1 and split["missed_move_where_forward_right"] == 0.0
+    with pytest.raises(ValueError, match="no cot records with a Prediction"):
+        given_prediction(backend, records[-1:])
 
 
 def test_tfv_pair_ranking_counts_ordered_pairs_per_step_and_ties_as_half():

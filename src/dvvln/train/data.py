@@ -105,6 +105,19 @@ def read_records(path: Path | str, tasks: Optional[Iterable[str]] = None, limit:
     return records
 
 
+def step_key(record: dict) -> tuple:
+    """A labelled state: (episode, step, deviation); deviation is None on the reference path."""
+    return (record["episode_id"], record["step"], record.get("deviation"))
+
+
+def draw_steps(records: Iterable[dict], n: int, seed: int) -> set[tuple]:
+    """N states drawn with ``random.Random(seed)`` from those of the cot records, in a
+    fixed order (sorted by repr), so every benchmark drawing with one seed from one file
+    scores the same steps."""
+    steps = sorted({step_key(r) for r in records if r["task"] == "cot"}, key=repr)
+    return set(random.Random(seed).sample(steps, min(n, len(steps))))
+
+
 @dataclass
 class Example:
     input_ids: list[int]

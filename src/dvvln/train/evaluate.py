@@ -17,7 +17,7 @@ from collections import defaultdict
 from typing import Optional, Sequence
 
 from dvvln.agent.parser import parse_cot
-from dvvln.agent.prompts import MEV_ACTION_PREFIX, prompt_observation_options
+from dvvln.agent.prompts import MEV_ACTION_PREFIX, normalize_entity, prompt_observation_options
 from dvvln.env.observations import option_letter
 from dvvln.llm.base import LLMBackend
 
@@ -83,12 +83,7 @@ def step_accuracy(
     if not usable:
         raise ValueError("no cot/act records with gt_letter to evaluate")
     check_forward_field(usable)
-    outputs: list[str] = []
-    for start in range(0, len(usable), batch_size):
-        chunk = usable[start : start + batch_size]
-        texts = backend.generate([r["prompt"] for r in chunk], n=1, temperature=0.0,
-                                 max_new_tokens=max_new_tokens, stop=("\n",))
-        outputs.extend(t[0] if t else "" for t in texts)
+    outputs = _greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size)
     correct = parsed = stop_total = stop_correct = 0
     letters = [read_letter(record, text) for record, text in zip(usable, outputs)]
     for record, letter in zip(usable, letters):
@@ -103,9 +98,6 @@ def step_accuracy(
     first = [(r, letter) for r, letter in zip(usable, letters) if r.get("step") == 0]
     # where the expert moves: does the model take the move where the forward rule would
     # not (reading the instruction), and miss it where the forward rule would take it?
-    moves = [(r, letter) for r, letter in zip(usable, letters) if r["gt_letter"] != "A"]
-    forward_wrong = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] != r["gt_letter"]]
-    forward_right = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] == r["gt_letter"]]
     return {
         "steps": n,
         "accuracy": correct / n,
@@ -116,14 +108,77 @@ def step_accuracy(
         "first_steps": len(first),
         "first_step_accuracy": sum(letter == r["gt_letter"] for r, letter in first) / len(first) if first else None,
         "first_step_forward": sum(forward_baseline(r) == r["gt_letter"] for r, _ in first) / len(first) if first else None,
+        **move_split(usable, letters),
+        "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
+                     for r, t in list(zip(usable, outputs))[:5]],
+    }
+
+
+def _greedy_outputs(backend: LLMBackend, prompts: Sequence[str], max_new_tokens: int, batch_size: int) -> list[str]:
+    outputs: list[str] = []
+    for start in range(0, len(prompts), batch_size):
+        texts = backend.generate(list(prompts[start : start + batch_size]), n=1, temperature=0.0,
+                                 max_new_tokens=max_new_tokens, stop=("\n",))
+        outputs.extend(t[0] if t else "" for t in texts)
+    return outputs
+
+
+def move_split(records: Sequence[dict], letters: Sequence[Optional[str]]) -> dict:
+    """Where the expert moves, split by the forward rule: the share of the moves the rule
+    misses that the model takes (what only reading the instruction gives), and the share
+    of those the rule takes that the model misses."""
+    moves = [(r, letter) for r, letter in zip(records, letters) if r["gt_letter"] != "A"]
+    forward_wrong = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] != r["gt_letter"]]
+    forward_right = [(r, letter) for r, letter in moves if r[FORWARD_FIELD] == r["gt_letter"]]
+    return {
         "moves_forward_wrong": len(forward_wrong),
         "expert_move_where_forward_wrong": (sum(letter == r["gt_letter"] for r, letter in forward_wrong)
                                             / len(forward_wrong) if forward_wrong else None),
         "moves_forward_right": len(forward_right),
         "missed_move_where_forward_right": (sum(letter != r["gt_letter"] for r, letter in forward_right)
                                             / len(forward_right) if forward_right else None),
-        "examples": [{"episode_id": r.get("episode_id"), "step": r.get("step"), "gt": r["gt_letter"], "output": t}
-                     for r, t in list(zip(usable, outputs))[:5]],
+    }
+
+
+def given_prediction(backend: LLMBackend, records: Sequence[dict], max_new_tokens: int = 40,
+                     batch_size: int = 32) -> dict:
+    """Where the chain breaks, on cot records: how often the model's own Prediction is
+    the label's (compared by ``normalize_entity``), its step accuracy where it is and
+    where it is not, and its step accuracy when the label's ``Prediction: X.`` is
+    written for it and it goes on from ``View match:`` (what the rest of the chain does
+    with the right landmark), split by the forward rule as in ``step_accuracy``. A
+    record whose target has no Prediction is skipped and counted."""
+    usable, truths = [], []
+    for record in records:
+        truth = parse_cot(record.get("target", ""), record_letters(record)).prediction if record.get("task") == "cot" else None
+        if truth and record.get("gt_letter"):
+            usable.append(record)
+            truths.append(truth)
+    if not usable:
+        raise ValueError("no cot records with a Prediction in their target and a gt_letter")
+    check_forward_field(usable)
+    own = [parse_cot(text, record_letters(r)) for r, text in
+           zip(usable, _greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size))]
+    written = [f" Prediction: {truth}. View match:" for truth in truths]
+    forced = _greedy_outputs(backend, [r["prompt"] + w for r, w in zip(usable, written)], max_new_tokens, batch_size)
+    letters = [read_letter(r, w + text) for r, w, text in zip(usable, written, forced)]
+    same = [p.prediction is not None and normalize_entity(p.prediction) == normalize_entity(t)
+            for p, t in zip(own, truths)]
+
+    def accuracy(rows: list[int], chosen: Sequence[Optional[str]]) -> Optional[float]:
+        return sum(chosen[i] == usable[i]["gt_letter"] for i in rows) / len(rows) if rows else None
+
+    own_letters = [p.action for p in own]
+    right = [i for i, s in enumerate(same) if s]
+    wrong = [i for i, s in enumerate(same) if not s]
+    return {
+        "steps": len(usable),
+        "skipped": sum(r.get("task") == "cot" for r in records) - len(usable),
+        "own_prediction_is_the_label": len(right) / len(usable),
+        "accuracy_where_own_prediction_right": accuracy(right, own_letters),
+        "accuracy_where_own_prediction_wrong": accuracy(wrong, own_letters),
+        "accuracy_given_prediction": accuracy(list(range(len(usable))), letters),
+        "given_prediction": move_split(usable, letters),
     }
 
 
