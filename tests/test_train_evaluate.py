@@ -189,3 +189,48 @@ def test_mev_option_ranking_rescores_every_option_of_the_step():
     built = {prompts.build_mev_prompt(masked, options, ["Step 1. go forward to <a hall>"], option) for option in options}
     assert {p for p, _ in backend.calls} == built and {c for _, c in backend.calls} == {" door"}
     assert mev_option_ranking(_PrefersOption("B"), [record])["mev_expert_option_top1"] == 0.0
+
+
+def test_caption_signal_counts_what_the_prompt_text_says_about_the_expert_move():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "caption_signal.py"
+    spec = importlib.util.spec_from_file_location("caption_signal", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    def record(gt, landmark, instruction, options, **extra):
+        directions = ["stop"] + [direction for direction, _ in options]
+        listed = ", ".join(["A. stop"] + [f"{chr(66 + i)}. {d} to <{c}>" for i, (d, c) in enumerate(options)])
+        return {"task": "cot", "episode_id": "1", "step": 0, "gt_letter": gt, "forward": "B", "landmark": landmark,
+                "directions": directions, "prompt": f"Input: Instruction: {instruction} Observation: [{listed}] "
+                "History: none.\nOutput:", **extra}
+
+    records = [
+        # the expert turns left to the mirror the caption names: the overlap rule finds it
+        record("C", "mirror", "Walk ahead, then turn left at the mirror.",
+               [("go forward", "a kitchen with a sink"), ("turn left", "a hallway with a mirror")]),
+        # the expert goes on: the forward rule and the overlap rule agree
+        record("B", "sink", "Walk past the sink.", [("go forward", "a kitchen with a sink"), ("turn right", "a bed")]),
+        # the expert turns right, but the landmark is in the forward caption: the overlap rule misses
+        record("D", "stairs", "Turn right and go up the stairs.",
+               [("go forward", "stairs going up"), ("turn left", "a wall"), ("turn right", "a bedroom")]),
+        record("A", "door", "Stop at the door.", [("go forward", "a door")]),  # a stop: no move
+        record("C", "mirror", "Turn left.", [("go forward", "a hall"), ("turn left", "a mirror")], off_path=True),
+    ]
+    report = module.signal(records)
+    assert report["moves"] == 3
+    assert report["forward_rule_move_accuracy"] == round(1 / 3, 4)
+    assert report["overlap_rule_move_accuracy"] == round(2 / 3, 4)
+    turn = report["turn"]
+    assert turn["steps"] == 2 and turn["overlap_rule_right"] == 0.5
+    assert turn["head_noun_in_expert_caption"] == 0.5  # the mirror yes, the stairs no
+    assert turn["head_noun_in_other_caption"] == 0.25  # (0 of 1 + 1 of 2) / 2
+    assert turn["expert_turn_word_in_instruction"] == 1.0  # left, right
+    assert turn["other_turn_word_in_instruction"] == 0.0  # "left" of the third step's C is not in its instruction
+    assert report["forward"]["steps"] == 1 and report["forward"]["overlap_rule_right"] == 1.0
+    broken = [record("E", "mirror", "Go.", [("go forward", "a hall")])]
+    with pytest.raises(ValueError, match="episode 1 step 0: the expert's letter E"):
+        module.signal(broken)
+    with pytest.raises(ValueError, match="no on-path cot records"):
+        module.signal(records[3:])
