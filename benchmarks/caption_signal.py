@@ -1,8 +1,8 @@
 """How much a step's prompt text says about the expert's move, with no model: given the
 label's own landmark (the Prediction of its CoT target), the word-overlap rule takes the
-option whose caption best holds the landmark (``LexicalMatcher``: content words, head
-noun double; ties, no overlap among them, go to the forward rule's letter, else to the
-first letter). Its accuracy over the steps where the expert moves, beside the forward
+option whose caption best holds the landmark (``dvvln.train.matching.overlap_letter``:
+content words, head noun double; ties, no overlap among them, go to the forward rule's
+letter, else to the first letter). Its accuracy over the steps where the expert moves, beside the forward
 rule's, is a ceiling of sorts for the View match a model learns from these captions.
 Split as in ``step_accuracy.py``: the moves the forward rule misses (the expert turns)
 and those it takes. Also, at those steps: how often the landmark's head noun is in the
@@ -21,9 +21,8 @@ import json
 import re
 from typing import Optional
 
-from dvvln.agent.prompts import prompt_observation_options
 from dvvln.train.data import read_records
-from dvvln.train.matching import LexicalMatcher, content_words
+from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
 TURN_WORDS = {"left": r"\bleft\b", "right": r"\bright\b", "back": r"\b(back|around|behind)\b",
               "up": r"\b(up|upstairs)\b", "down": r"\b(down|downstairs)\b"}
@@ -35,19 +34,6 @@ def turn_word(direction: str) -> Optional[str]:
     return next((word for word in TURN_WORDS if word in direction), None)
 
 
-def caption_of(option: str) -> str:
-    """``B. turn left to <a hallway ...>`` -> ``a hallway ...``."""
-    return option.split("<", 1)[1].rstrip(">") if "<" in option else ""
-
-
-def overlap_pick(landmark: str, captions: dict[str, str], forward: str) -> str:
-    matcher = LexicalMatcher()
-    scores = {letter: matcher.score_one(landmark, caption) for letter, caption in captions.items()}
-    best = max(scores.values())
-    tied = [letter for letter, score in scores.items() if score == best]
-    return forward if forward in tied else sorted(tied)[0]
-
-
 def signal(records: list[dict]) -> dict:
     counts = {kind: {"steps": 0, "overlap_right": 0, "forward_right": 0, "head_in_expert": 0, "head_in_other": 0.0,
                      "turn_word_expert": 0, "turn_word_other": 0.0, "with_other_turns": 0} for kind in ("turn", "forward")}
@@ -55,17 +41,15 @@ def signal(records: list[dict]) -> dict:
         if record.get("task") != "cot" or record.get("off_path") or record.get("gt_letter") in (None, "A"):
             continue
         expert, forward = record["gt_letter"], record["forward"]
-        options = [o for o in prompt_observation_options(record["prompt"]) if not o.startswith("A.")]
-        captions = {o.split(".", 1)[0].strip(): caption_of(o) for o in options}
+        captions = move_captions(record["prompt"])
         if expert not in captions:
             raise ValueError(f"episode {record.get('episode_id')} step {record.get('step')}: the expert's letter "
                              f"{expert} is not among the prompt's options {sorted(captions)}")
         row = counts["turn" if expert != forward else "forward"]
         row["steps"] += 1
-        row["overlap_right"] += overlap_pick(record["landmark"], captions, forward) == expert
+        row["overlap_right"] += overlap_letter(record["landmark"], captions, forward) == expert
         row["forward_right"] += forward == expert
-        words = content_words(record["landmark"])
-        head = words[-1] if words else None
+        head = head_noun(record["landmark"])
         others = [letter for letter in captions if letter != expert]
         row["head_in_expert"] += head is not None and head in content_words(captions[expert])
         if others:

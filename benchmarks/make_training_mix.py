@@ -12,6 +12,13 @@ whatever the seeded sample gives, about the label file's own 17% on R2R).
 ``dvvln labels --off-path``), so a twin mix without them can be drawn from the same file
 with the same seed and count.
 
+``--overlap-agrees-only`` keeps, of the steps where the expert moves, only those where
+the word-overlap rule given the label's landmark takes the expert's move
+(``dvvln.train.matching.overlap_agrees``: the captions point at it, or say nothing and
+the expert goes forward), so that the View match the CoT teaches is one the prompt's
+captions show; stops are thinned by the same share (seeded), so the share of stops
+stays the file's. A step's cot record decides for all of its records.
+
 ``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
 record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
 and act for the pretraining stage): the mix shared-prefix packing (``dvvln train
@@ -25,6 +32,8 @@ from __future__ import annotations
 import argparse
 import json
 import random
+
+from dvvln.train.matching import overlap_agrees
 
 
 def record_key(record: dict) -> tuple:
@@ -49,6 +58,8 @@ def main() -> None:
                         help="comma list of the record tasks kept (with --whole-steps, any of pred,vm,act,cot,tfv,mev)")
     parser.add_argument("--on-path-only", action="store_true",
                         help="leave out the off-path states (records with off_path: true)")
+    parser.add_argument("--overlap-agrees-only", action="store_true",
+                        help="keep only the moves the word-overlap rule takes (dvvln.train.matching.overlap_agrees)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     tasks = [task for task in args.tasks.split(",") if task]
@@ -64,6 +75,10 @@ def main() -> None:
             excluded.update(record_key(json.loads(line)) for line in handle)
     by_task: dict[str, list[str]] = {task: [] for task in tasks}
     by_step: dict[tuple, list[str]] = {}  # the records of each (episode, step, deviation), for --whole-steps
+    # --overlap-agrees-only: every move and every stop, and the moves left out
+    move_steps: set[tuple] = set()
+    stop_steps: set[tuple] = set()
+    disagree: set[tuple] = set()
     first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
     later_cot: list[str] = []
     with open(args.train) as handle:
@@ -72,11 +87,28 @@ def main() -> None:
             task = record["task"]
             if args.on_path_only and record.get("off_path"):
                 continue
+            if args.overlap_agrees_only and task == "cot":
+                key = (record.get("episode_id"), record.get("step"), record.get("deviation"))
+                (stop_steps if record.get("gt_letter") == "A" else move_steps).add(key)
+                if overlap_agrees(record) is False:
+                    disagree.add(key)
             if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)
                 by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)
                 if task == "cot":
                     (first_step_cot if record.get("step") == 0 else later_cot).append(line)
+    if disagree:
+        # stops are thinned by the share of moves left out (seeded), so the share of stops
+        # stays the label file's and the twin without the filter stops as often
+        kept_share = 1 - len(disagree) / max(1, len(move_steps))
+        ordered = sorted(stop_steps, key=repr)
+        thinned = set(random.Random(f"{args.seed}:stops").sample(ordered, len(ordered) - round(kept_share * len(ordered))))
+        for key in disagree | thinned:
+            by_step.pop(key, None)
+        kept = {line for lines in by_step.values() for line in lines}
+        by_task = {task: [line for line in lines if line in kept] for task, lines in by_task.items()}
+        first_step_cot = [line for line in first_step_cot if line in kept]
+        later_cot = [line for line in later_cot if line in kept]
     rng = random.Random(args.seed)
     mix: list[str] = []
     if args.whole_steps is not None:

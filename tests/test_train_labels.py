@@ -401,3 +401,55 @@ def test_training_mix_can_leave_out_the_off_path_states(caption_world, spacy_ext
     assert on_path and not any(r.get("off_path") for r in on_path)
     key = lambda r: json.dumps(r, sort_keys=True)  # noqa: E731
     assert sorted(map(key, on_path)) == sorted(key(r) for r in every if not r.get("off_path"))
+
+
+def _step_records(episode: str, step: int, expert: str, landmark: str, captions: list[str]) -> list[dict]:
+    listed = ", ".join(["A. stop"] + [f"{chr(66 + i)}. go somewhere to <{c}>" for i, c in enumerate(captions)])
+    prompt = f"Input: Instruction: Go. Observation: [{listed}] History: none.\nOutput:"
+    base = {"episode_id": episode, "step": step, "gt_letter": expert, "forward": "B", "landmark": landmark,
+            "prompt": prompt}
+    return [{**base, "task": "cot", "target": f" Action: {expert}."},
+            {**base, "task": "tfv", "target": " True", "prompt": prompt + " Is it? Answer:"}]
+
+
+def test_overlap_rule_and_the_mix_that_keeps_only_the_moves_it_takes(tmp_path):
+    import subprocess
+    import sys
+
+    from dvvln.train.matching import overlap_agrees, overlap_letter
+
+    captions = {"B": "a kitchen with a sink", "C": "a hallway with mirrors", "D": "a bedroom with a mirror"}
+    assert overlap_letter("the mirror", captions, "B") == "C"  # a tie of C and D goes to the first letter
+    assert overlap_letter("a sofa", captions, "B") == "B"  # no overlap anywhere: the forward rule
+    assert overlap_letter("the kitchen sink", captions, "B") == "B"
+    [agreeing, _] = _step_records("1", 0, "C", "mirror", ["a kitchen", "a mirror"])
+    [disagreeing, _] = _step_records("1", 1, "B", "mirror", ["a kitchen", "a mirror"])
+    [silent_turn, _] = _step_records("1", 2, "C", "sofa", ["a kitchen", "a mirror"])
+    [stop, _] = _step_records("1", 3, "A", "door", ["a door"])
+    assert overlap_agrees(agreeing) is True
+    assert overlap_agrees(disagreeing) is False  # the caption points at C, the expert goes on
+    assert overlap_agrees(silent_turn) is False  # nothing points at C: the rule goes forward
+    assert overlap_agrees(stop) is None and overlap_agrees({"gt_letter": "B"}) is None
+
+    # 40 episodes of four steps: an agreeing move, a disagreeing move, two silent
+    # forward moves (agreeing), and a stop; a quarter of the moves disagree
+    records = []
+    for e in range(40):
+        records += _step_records(str(e), 0, "C", "mirror", ["a kitchen", "a mirror"])
+        records += _step_records(str(e), 1, "B", "mirror", ["a kitchen", "a mirror"])
+        records += _step_records(str(e), 2, "B", "sofa", ["a kitchen", "a mirror"])
+        records += _step_records(str(e), 3, "B", "sofa", ["a hall"])
+        records += _step_records(str(e), 4, "A", "door", ["a door"])
+    labels = tmp_path / "labels.jsonl"
+    write_jsonl(records, labels)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "make_training_mix.py"
+    out = tmp_path / "agree"
+    subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
+                    "--whole-steps", "1000", "--tasks", "cot,tfv", "--seed", "3", "--overlap-agrees-only"],
+                   check=True, capture_output=True)
+    mix = [json.loads(line) for line in open(f"{out}_train_mix.jsonl")]
+    steps = {(r["episode_id"], r["step"]) for r in mix}
+    assert not any(step == 1 for _, step in steps)  # every disagreeing move is left out, with its tfv record
+    assert sum(step in (0, 2, 3) for _, step in steps) == 120  # every agreeing move is kept
+    assert sum(step == 4 for _, step in steps) == 30  # the stops thinned to three quarters, as the moves
+    assert len(mix) == 2 * len(steps)  # a step's records go or stay together

@@ -103,6 +103,12 @@ def prompt_observation_options(prompt: str) -> list[str]:
     return _OPTION_BOUNDARY.split(found[-1]) if found else []
 
 
+def option_caption(option: str) -> str:
+    """The caption of one listed option: ``B. turn left to <a hallway>`` -> ``a hallway``
+    (empty for stop)."""
+    return option.split("<", 1)[1].rsplit(">", 1)[0] if "<" in option else ""
+
+
 def format_history(history: Sequence[str]) -> str:
     """``Step 1. go forward to <...>. Step 2. ...``; ``none`` before the first move."""
     if not history:

@@ -21,6 +21,8 @@ from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
+from dvvln.agent.prompts import option_caption, prompt_observation_options
+
 
 @dataclass(frozen=True)
 class ViewRef:
@@ -78,6 +80,41 @@ def _stem(word: str) -> str:
 
 def content_words(text: str) -> list[str]:
     return [_stem(w) for w in _WORD.findall(text.lower()) if w not in _STOP]
+
+
+def head_noun(entity: str) -> Optional[str]:
+    """The last content word of an entity ("the glass table" -> "table"), stemmed."""
+    words = content_words(entity)
+    return words[-1] if words else None
+
+
+def move_captions(prompt: str) -> dict[str, str]:
+    """Letter -> caption of each move option of a prompt's observation (stop left out)."""
+    options = prompt_observation_options(prompt)
+    return {o.split(".", 1)[0].strip(): option_caption(o) for o in options if not o.startswith("A.")}
+
+
+def overlap_letter(landmark: str, captions: dict[str, str], forward: str) -> str:
+    """The word-overlap rule given a landmark: the move option whose caption best holds
+    it (``LexicalMatcher``); a tie, no overlap at all among them, goes to the forward
+    rule's letter when it is tied, else to the first letter."""
+    matcher = LexicalMatcher()
+    scores = {letter: matcher.score_one(landmark, caption) for letter, caption in captions.items()}
+    best = max(scores.values())
+    tied = [letter for letter, score in scores.items() if score == best]
+    return forward if forward in tied else sorted(tied)[0]
+
+
+def overlap_agrees(record: dict) -> Optional[bool]:
+    """At a labelled step where the expert moves: whether the word-overlap rule given the
+    label's landmark takes the expert's letter (the captions point at the expert's move,
+    or say nothing and the expert goes forward). None at a stop or for a record without
+    ``gt_letter``, ``forward`` and ``landmark``."""
+    expert, forward, landmark = record.get("gt_letter"), record.get("forward"), record.get("landmark")
+    if expert in (None, "A") or forward is None or not landmark:
+        return None
+    captions = move_captions(record.get("prompt", ""))
+    return bool(captions) and overlap_letter(landmark, captions, forward) == expert
 
 
 class LexicalMatcher:
