@@ -2,8 +2,9 @@
 label's own landmark (the Prediction of its CoT target), the word-overlap rule takes the
 option whose caption best holds the landmark (``dvvln.train.matching.overlap_letter``:
 content words, head noun double; ties, no overlap among them, go to the forward rule's
-letter, else to the first letter). Its accuracy over the steps where the expert moves, beside the forward
-rule's, is a ceiling of sorts for the View match a model learns from these captions.
+letter, else to the first letter). Its accuracy over the steps where the expert moves,
+beside the forward rule's, is a ceiling of sorts for the View match a model learns from
+these captions.
 Split as in ``step_accuracy.py``: the moves the forward rule misses (the expert turns)
 and those it takes. Also, at those steps: how often the landmark's head noun is in the
 expert option's caption against the mean other move option, and how often the turn word

@@ -96,8 +96,6 @@ def step_accuracy(
     chance = sum(1.0 / max(1, int(r.get("n_options", 1))) for r in usable) / n
     forward = sum(forward_baseline(r) == r["gt_letter"] for r in usable) / n
     first = [(r, letter) for r, letter in zip(usable, letters) if r.get("step") == 0]
-    # where the expert moves: does the model take the move where the forward rule would
-    # not (reading the instruction), and miss it where the forward rule would take it?
     return {
         "steps": n,
         "accuracy": correct / n,
