@@ -22,6 +22,7 @@ import json
 import re
 from typing import Optional
 
+from dvvln.env.observations import option_index, option_letter
 from dvvln.train.data import read_records
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
@@ -58,9 +59,9 @@ def signal(records: list[dict]) -> dict:
         found = _INSTRUCTION.search(record["prompt"])
         instruction = found.group(1).lower() if found else ""
         directions = record.get("directions") or []
-        word = turn_word(directions[ord(expert) - 65]) if len(directions) > ord(expert) - 65 else None
+        word = turn_word(directions[option_index(expert)]) if len(directions) > option_index(expert) else None
         row["turn_word_expert"] += word is not None and re.search(TURN_WORDS[word], instruction) is not None
-        other_words = [turn_word(d) for i, d in enumerate(directions) if i and chr(65 + i) not in (expert, forward)]
+        other_words = [turn_word(d) for i, d in enumerate(directions) if i and option_letter(i) not in (expert, forward)]
         other_words = [w for w in other_words if w]
         if other_words:
             row["with_other_turns"] += 1

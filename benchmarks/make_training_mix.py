@@ -33,6 +33,7 @@ import argparse
 import json
 import random
 
+from dvvln.train.data import step_key
 from dvvln.train.matching import overlap_agrees
 
 
@@ -82,19 +83,22 @@ def main() -> None:
     first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
     later_cot: list[str] = []
     with open(args.train) as handle:
-        for line in handle:
+        for number, line in enumerate(handle, start=1):
             record = json.loads(line)
             task = record["task"]
+            try:
+                key = step_key(record)
+            except KeyError as missing:
+                raise SystemExit(f"{args.train} record {number}: no field {missing} (labels from `dvvln labels` carry it)")
             if args.on_path_only and record.get("off_path"):
                 continue
             if args.overlap_agrees_only and task == "cot":
-                key = (record.get("episode_id"), record.get("step"), record.get("deviation"))
                 (stop_steps if record.get("gt_letter") == "A" else move_steps).add(key)
                 if overlap_agrees(record) is False:
                     disagree.add(key)
             if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)
-                by_step.setdefault((record.get("episode_id"), record.get("step"), record.get("deviation")), []).append(line)
+                by_step.setdefault(key, []).append(line)
                 if task == "cot":
                     (first_step_cot if record.get("step") == 0 else later_cot).append(line)
     if disagree:

@@ -29,10 +29,11 @@ import json
 
 from dvvln.agent.parser import parse_entity_answer
 from dvvln.agent.prompts import normalize_entity
+from dvvln.env.observations import option_index
 from dvvln.eval.setup import make_backend
 from dvvln.llm.choices import score_choices
 from dvvln.train.data import draw_steps, read_records, step_key
-from dvvln.train.evaluate import given_prediction, mev_option_ranking, step_accuracy, tfv_pair_ranking
+from dvvln.train.evaluate import given_prediction, greedy_outputs, mev_option_ranking, step_accuracy, tfv_pair_ranking
 
 
 def main() -> None:
@@ -68,10 +69,13 @@ def main() -> None:
         chosen = {task: [r for r in everything if r["task"] == task][:args.limit] for task in ("cot", "tfv", "mev")}
     records = chosen["cot"]
     backend = make_backend("hf", model=args.model, adapter=args.adapter, threads=args.threads)
-    report = step_accuracy(backend, records)
+    # the free-running outputs are generated once and shared with --given-prediction
+    prompts = [r["prompt"] for r in records]
+    known = dict(zip(prompts, greedy_outputs(backend, prompts)))
+    report = step_accuracy(backend, records, known=known)
     report = {k: v for k, v in report.items() if k != "examples"}
     if args.given_prediction:
-        report["chain"] = given_prediction(backend, records)
+        report["chain"] = given_prediction(backend, records, known=known)
     if args.verifiers:
         tfv = chosen["tfv"]
         p_true = [p for p, _ in score_choices(backend, [r["prompt"] for r in tfv], [[" True", " False"]] * len(tfv))]
@@ -91,7 +95,7 @@ def main() -> None:
             forward_rule = [float(r["candidate_letter"] == r["forward"]) for r in tfv]
             report["tfv_pair_ranking_forward_rule"] = tfv_pair_ranking(tfv, forward_rule)["tfv_pair_ranking"]
         if lettered and all(r.get("option_order") == "straight-first" for r in tfv):
-            letter_order = [-99.0 if r["candidate_letter"] == "A" else -float(ord(r["candidate_letter"])) for r in tfv]
+            letter_order = [-99.0 if r["candidate_letter"] == "A" else -float(option_index(r["candidate_letter"])) for r in tfv]
             report["tfv_pair_ranking_letter_order"] = tfv_pair_ranking(tfv, letter_order)["tfv_pair_ranking"]
     if args.verifiers and not args.no_mev:
         # the expert's-action records only (labels built with --mev-mask landmark also hold wrong actions)

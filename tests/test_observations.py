@@ -5,7 +5,7 @@ import pytest
 
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import (
-    MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, ObservationBuilder, direction_phrase, option_letter, sector_index,
+    MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, ObservationBuilder, direction_phrase, option_index, option_letter, sector_index,
 )
 
 D = math.radians
@@ -47,6 +47,10 @@ def test_sector_index_centred():
 
 def test_option_letters():
     assert [option_letter(i) for i in (0, 1, 25, 26, 27)] == ["A", "B", "Z", "AA", "AB"]
+    assert [option_index(option_letter(i)) for i in range(0, 60)] == list(range(0, 60))
+    for bad in ("", "a", "AAA", "B.", "1"):
+        with pytest.raises(ValueError, match="not an option letter"):
+            option_index(bad)
 
 
 def _navgpt(root, scan, captions):

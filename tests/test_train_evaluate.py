@@ -11,8 +11,8 @@ from dvvln.agent import prompts
 from dvvln.llm.hf import HFBackend
 from dvvln.llm.tiny import build_tiny_llama
 from dvvln.train.config import TrainConfig
-from dvvln.train.evaluate import (forward_baseline, given_prediction, mev_option_ranking, read_letter, step_accuracy,
-                                  tfv_pair_ranking)
+from dvvln.train.evaluate import (forward_baseline, given_prediction, greedy_outputs, mev_option_ranking, read_letter,
+                                  step_accuracy, tfv_pair_ranking)
 from dvvln.train.labels import write_jsonl
 from dvvln.train.trainer import train
 
@@ -147,6 +147,25 @@ def test_given_prediction_tells_the_landmark_from_the_match():
     assert split["moves_forward_right"] == 1 and split["missed_move_where_forward_right"] == 0.0
     with pytest.raises(ValueError, match="no cot records with a Prediction"):
         given_prediction(backend, records[-1:])
+
+    # outputs generated once are not generated again: the free ones come from `known`
+    asked: list[str] = []
+    rules = backend.respond
+
+    def counting(prompt: str):
+        asked.append(prompt)
+        return rules(prompt)
+
+    counted = ScriptedBackend(counting)
+    prompts = [r["prompt"] for r in records]
+    known = dict(zip(prompts, greedy_outputs(counted, prompts + prompts[:2], batch_size=2)))
+    assert len(asked) == len(records)  # repeated prompts are generated once
+    asked.clear()
+    assert given_prediction(counted, records, known=known) == report
+    assert asked and all(p.endswith("View match:") for p in asked)  # only the continuations from the label's Prediction
+    asked.clear()
+    assert step_accuracy(counted, records, known=known)["accuracy"] == step_accuracy(backend, records)["accuracy"]
+    assert not asked
 
 
 def test_tfv_pair_ranking_counts_ordered_pairs_per_step_and_ties_as_half():

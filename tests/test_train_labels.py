@@ -453,3 +453,9 @@ def test_overlap_rule_and_the_mix_that_keeps_only_the_moves_it_takes(tmp_path):
     assert sum(step in (0, 2, 3) for _, step in steps) == 120  # every agreeing move is kept
     assert sum(step == 4 for _, step in steps) == 30  # the stops thinned to three quarters, as the moves
     assert len(mix) == 2 * len(steps)  # a step's records go or stay together
+
+    # a record without the fields of its state is an error that names the file, the record and the field
+    write_jsonl(records[:3] + [{k: v for k, v in records[3].items() if k != "step"}], labels)
+    failed = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
+                             "--whole-steps", "10"], capture_output=True, text=True)
+    assert failed.returncode != 0 and f"{labels} record 4: no field 'step'" in failed.stderr

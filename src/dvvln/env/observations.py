@@ -294,6 +294,16 @@ def option_letter(index: int) -> str:
     return letters[index // 26 - 1] + letters[index % 26]
 
 
+def option_index(letter: str) -> int:
+    """The inverse of :func:`option_letter` ("A" -> 0, "AA" -> 26); anything else: ValueError."""
+    letters = string.ascii_uppercase
+    if len(letter) == 1 and letter in letters:
+        return letters.index(letter)
+    if len(letter) == 2 and letter[0] in letters and letter[1] in letters:
+        return (letters.index(letter[0]) + 1) * 26 + letters.index(letter[1])
+    raise ValueError(f"{letter!r} is not an option letter (A-Z, then AA, AB, ...)")
+
+
 OPTION_ORDERS = ("left-to-right", "straight-first")
 """How moves are lettered after ``A. stop``. left-to-right: as the agent faces, from
 its left round to its right. straight-first: by how far a move turns from straight

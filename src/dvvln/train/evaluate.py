@@ -14,7 +14,7 @@ optimistic bar.
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
 from dvvln.agent.parser import parse_cot
 from dvvln.agent.prompts import MEV_ACTION_PREFIX, normalize_entity, prompt_observation_options
@@ -69,6 +69,7 @@ def step_accuracy(
     records: Sequence[dict],
     max_new_tokens: int = 40,
     batch_size: int = 32,
+    known: Optional[Mapping[str, str]] = None,
 ) -> dict:
     """Greedy step accuracy over cot/act records (each needs ``prompt`` and ``gt_letter``),
     also on episodes' first steps alone: on R2R the first move decides most episodes and
@@ -78,12 +79,12 @@ def step_accuracy(
     instruction gives), ``missed_move_where_forward_right`` how often it misses the move
     where the rule would take it. Every record needs the
     ``forward`` field the label builder writes (older labels are refused: rebuild them
-    with ``dvvln labels``)."""
+    with ``dvvln labels``). ``known``: outputs already generated (:func:`greedy_outputs`)."""
     usable = [r for r in records if r.get("task") in ("cot", "act") and r.get("gt_letter")]
     if not usable:
         raise ValueError("no cot/act records with gt_letter to evaluate")
     check_forward_field(usable)
-    outputs = _greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size)
+    outputs = greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size, known)
     correct = parsed = stop_total = stop_correct = 0
     letters = [read_letter(record, text) for record, text in zip(usable, outputs)]
     for record, letter in zip(usable, letters):
@@ -112,13 +113,19 @@ def step_accuracy(
     }
 
 
-def _greedy_outputs(backend: LLMBackend, prompts: Sequence[str], max_new_tokens: int, batch_size: int) -> list[str]:
-    outputs: list[str] = []
-    for start in range(0, len(prompts), batch_size):
-        texts = backend.generate(list(prompts[start : start + batch_size]), n=1, temperature=0.0,
-                                 max_new_tokens=max_new_tokens, stop=("\n",))
-        outputs.extend(t[0] if t else "" for t in texts)
-    return outputs
+def greedy_outputs(backend: LLMBackend, prompts: Sequence[str], max_new_tokens: int = 40, batch_size: int = 32,
+                   known: Optional[Mapping[str, str]] = None) -> list[str]:
+    """The greedy continuation of each prompt, up to its first newline. Prompts in
+    ``known`` (prompt -> output, e.g. ``dict(zip(prompts, greedy_outputs(...)))`` of an
+    earlier call with the same settings) are not generated again."""
+    known = known or {}
+    todo = list(dict.fromkeys(p for p in prompts if p not in known))
+    made: dict[str, str] = {}
+    for start in range(0, len(todo), batch_size):
+        batch = todo[start : start + batch_size]
+        texts = backend.generate(batch, n=1, temperature=0.0, max_new_tokens=max_new_tokens, stop=("\n",))
+        made.update((prompt, t[0] if t else "") for prompt, t in zip(batch, texts))
+    return [known[p] if p in known else made[p] for p in prompts]
 
 
 def move_split(records: Sequence[dict], letters: Sequence[Optional[str]]) -> dict:
@@ -139,13 +146,14 @@ def move_split(records: Sequence[dict], letters: Sequence[Optional[str]]) -> dic
 
 
 def given_prediction(backend: LLMBackend, records: Sequence[dict], max_new_tokens: int = 40,
-                     batch_size: int = 32) -> dict:
+                     batch_size: int = 32, known: Optional[Mapping[str, str]] = None) -> dict:
     """Where the chain breaks, on cot records: how often the model's own Prediction is
     the label's (compared by ``normalize_entity``), its step accuracy where it is and
     where it is not, and its step accuracy when the label's ``Prediction: X.`` is
     written for it and it goes on from ``View match:`` (what the rest of the chain does
     with the right landmark), split by the forward rule as in ``step_accuracy``. A
-    record whose target has no Prediction is skipped and counted."""
+    record whose target has no Prediction is skipped and counted. ``known``: the free
+    outputs already generated (:func:`greedy_outputs`)."""
     usable, truths = [], []
     for record in records:
         truth = parse_cot(record.get("target", ""), record_letters(record)).prediction if record.get("task") == "cot" else None
@@ -156,9 +164,9 @@ def given_prediction(backend: LLMBackend, records: Sequence[dict], max_new_token
         raise ValueError("no cot records with a Prediction in their target and a gt_letter")
     check_forward_field(usable)
     own = [parse_cot(text, record_letters(r)) for r, text in
-           zip(usable, _greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size))]
+           zip(usable, greedy_outputs(backend, [r["prompt"] for r in usable], max_new_tokens, batch_size, known))]
     written = [f" Prediction: {truth}. View match:" for truth in truths]
-    forced = _greedy_outputs(backend, [r["prompt"] + w for r, w in zip(usable, written)], max_new_tokens, batch_size)
+    forced = greedy_outputs(backend, [r["prompt"] + w for r, w in zip(usable, written)], max_new_tokens, batch_size)
     letters = [read_letter(r, w + text) for r, w, text in zip(usable, written, forced)]
     same = [p.prediction is not None and normalize_entity(p.prediction) == normalize_entity(t)
             for p, t in zip(own, truths)]
