@@ -12,7 +12,15 @@ of the expert's direction (left, right, back or around, up, down) is in the inst
 against the other turning options'. On-path cot records only (off-path states are
 skipped). One JSON object per labels file.
 
+``--objects`` also asks what NavGPT's object lists (``objects_list``: the objects within
+3 m in the 45-degree sector of each move's heading, ``NavGPTObjects``, which the prompts
+do not show) would add: each labelled episode is replayed along its reference path
+(``train.labels.replay_episode``, episodes of ``--split`` under ``--data``) to find each
+option's objects; it reports how often an option has any, the head-noun counts on the
+objects, and the overlap rule on the objects alone and on caption and objects together.
+
     python benchmarks/caption_signal.py --labels runs/caps/sum12.jsonl runs/caps/sum0.jsonl runs/caps/full0.jsonl
+    python benchmarks/caption_signal.py --labels runs/caps/sum12.jsonl --objects
 """
 
 from __future__ import annotations
@@ -20,10 +28,14 @@ from __future__ import annotations
 import argparse
 import json
 import re
-from typing import Optional
+from typing import Mapping, Optional
 
-from dvvln.env.observations import option_index, option_letter
+from dvvln.env.data_root import connectivity_dir, resolve_data_root
+from dvvln.env.datasets import load_episodes
+from dvvln.env.graph import GraphStore
+from dvvln.env.observations import NavGPTObjects, NoCaptions, ObservationBuilder, option_index, option_letter
 from dvvln.train.data import read_records
+from dvvln.train.labels import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
 TURN_WORDS = {"left": r"\bleft\b", "right": r"\bright\b", "back": r"\b(back|around|behind)\b",
@@ -36,26 +48,75 @@ def turn_word(direction: str) -> Optional[str]:
     return next((word for word in TURN_WORDS if word in direction), None)
 
 
-def signal(records: list[dict]) -> dict:
-    counts = {kind: {"steps": 0, "overlap_right": 0, "forward_right": 0, "head_in_expert": 0, "head_in_other": 0.0,
-                     "turn_word_expert": 0, "turn_word_other": 0.0, "with_other_turns": 0} for kind in ("turn", "forward")}
+def option_objects(records: list[dict], root, split: str) -> dict[tuple, dict[str, list[str]]]:
+    """(episode, step) -> letter -> the NavGPT objects of each move option, for the
+    on-path cot records, from the episodes of ``split`` replayed along their reference
+    paths in each record's option order. The options' directions must be the record's."""
+    wanted = {(r["episode_id"], r["step"]): r for r in records
+              if r.get("task") == "cot" and not r.get("off_path")}
+    episodes = {e.episode_id: e for e in load_episodes(root, "r2r", split)}
+    graphs, objects = GraphStore(connectivity_dir(root)), NavGPTObjects(root)
+    builders: dict[str, ObservationBuilder] = {}
+    found: dict[tuple, dict[str, list[str]]] = {}
+    for episode_id in sorted({key[0] for key in wanted}):
+        if episode_id not in episodes:
+            raise ValueError(f"episode {episode_id}: not in the {split} split under {root}")
+        order = next(r["option_order"] for key, r in wanted.items() if key[0] == episode_id)
+        builder = builders.setdefault(order, ObservationBuilder(NoCaptions(), order=order))
+        episode = episodes[episode_id]
+        for step, (observation, _, _, _) in enumerate(replay_episode(episode, graphs, builder)):
+            record = wanted.get((episode_id, step))
+            if record is None:
+                continue
+            if [o.direction for o in observation.options] != record.get("directions"):
+                raise ValueError(f"episode {episode_id} step {step}: the replayed options "
+                                 f"{[o.direction for o in observation.options]} are not the record's {record.get('directions')}")
+            found[(episode_id, step)] = {o.letter: objects.objects(episode.scan, observation.viewpoint, o.heading)
+                                         for o in observation.options if o.letter != "A"}
+    return found
+
+
+def _head_in(head: Optional[str], texts: Mapping[str, str], expert: str) -> tuple[bool, Optional[float]]:
+    """Whether the head noun is in the expert option's text, and its mean over the others (None: no others)."""
+    others = [letter for letter in texts if letter != expert]
+    has = lambda text: head is not None and head in content_words(text)  # noqa: E731
+    return has(texts[expert]), (sum(has(texts[o]) for o in others) / len(others) if others else None)
+
+
+def signal(records: list[dict], objects: Optional[Mapping[tuple, Mapping[str, list[str]]]] = None) -> dict:
+    """The counts above; with ``objects`` (:func:`option_objects`) also those on the objects."""
+    names = ["steps", "overlap_right", "forward_right", "head_in_expert", "head_in_other", "turn_word_expert",
+             "turn_word_other", "with_other_turns", "objects_any", "objects_head_in_expert", "objects_head_in_other",
+             "objects_overlap_right", "both_overlap_right"]
+    counts = {kind: dict.fromkeys(names, 0) for kind in ("turn", "forward")}
     for record in records:
         if record.get("task") != "cot" or record.get("off_path") or record.get("gt_letter") in (None, "A"):
             continue
         expert, forward = record["gt_letter"], record["forward"]
+        where = f"episode {record.get('episode_id')} step {record.get('step')}"
         captions = move_captions(record["prompt"])
         if expert not in captions:
-            raise ValueError(f"episode {record.get('episode_id')} step {record.get('step')}: the expert's letter "
-                             f"{expert} is not among the prompt's options {sorted(captions)}")
+            raise ValueError(f"{where}: the expert's letter {expert} is not among the prompt's options {sorted(captions)}")
         row = counts["turn" if expert != forward else "forward"]
         row["steps"] += 1
         row["overlap_right"] += overlap_letter(record["landmark"], captions, forward) == expert
         row["forward_right"] += forward == expert
         head = head_noun(record["landmark"])
-        others = [letter for letter in captions if letter != expert]
-        row["head_in_expert"] += head is not None and head in content_words(captions[expert])
-        if others:
-            row["head_in_other"] += sum(head is not None and head in content_words(captions[o]) for o in others) / len(others)
+        in_expert, in_other = _head_in(head, captions, expert)
+        row["head_in_expert"] += in_expert
+        row["head_in_other"] += in_other or 0.0
+        if objects is not None:
+            listed = objects.get((record["episode_id"], record["step"]))
+            if listed is None or set(listed) != set(captions):
+                raise ValueError(f"{where}: no objects for the options {sorted(captions)}")
+            named = {letter: ", ".join(re.sub(r"_\d+$", "", name) for name in names) for letter, names in listed.items()}
+            row["objects_any"] += bool(listed[expert])
+            in_expert, in_other = _head_in(head, named, expert)
+            row["objects_head_in_expert"] += in_expert
+            row["objects_head_in_other"] += in_other or 0.0
+            row["objects_overlap_right"] += overlap_letter(record["landmark"], named, forward) == expert
+            both = {letter: f"{captions[letter]}, {named[letter]}" for letter in captions}
+            row["both_overlap_right"] += overlap_letter(record["landmark"], both, forward) == expert
         found = _INSTRUCTION.search(record["prompt"])
         instruction = found.group(1).lower() if found else ""
         directions = record.get("directions") or []
@@ -71,9 +132,12 @@ def signal(records: list[dict]) -> dict:
     if not moves:
         raise ValueError("no on-path cot records where the expert moves")
     share = lambda value, n: round(value / n, 4) if n else None  # noqa: E731
-    report = {"moves": moves,
-              "forward_rule_move_accuracy": share(sum(r["forward_right"] for r in counts.values()), moves),
-              "overlap_rule_move_accuracy": share(sum(r["overlap_right"] for r in counts.values()), moves)}
+    total = lambda name: sum(r[name] for r in counts.values())  # noqa: E731
+    report = {"moves": moves, "forward_rule_move_accuracy": share(total("forward_right"), moves),
+              "overlap_rule_move_accuracy": share(total("overlap_right"), moves)}
+    if objects is not None:
+        report["objects_overlap_rule_move_accuracy"] = share(total("objects_overlap_right"), moves)
+        report["caption_and_objects_overlap_rule_move_accuracy"] = share(total("both_overlap_right"), moves)
     for kind, row in counts.items():
         n = row["steps"]
         report[kind] = {"steps": n, "overlap_rule_right": share(row["overlap_right"], n),
@@ -81,15 +145,26 @@ def signal(records: list[dict]) -> dict:
                         "head_noun_in_other_caption": share(row["head_in_other"], n),
                         "expert_turn_word_in_instruction": share(row["turn_word_expert"], n),
                         "other_turn_word_in_instruction": share(row["turn_word_other"], row["with_other_turns"])}
+        if objects is not None:
+            report[kind].update({"expert_option_has_objects": share(row["objects_any"], n),
+                                 "head_noun_in_expert_objects": share(row["objects_head_in_expert"], n),
+                                 "head_noun_in_other_objects": share(row["objects_head_in_other"], n),
+                                 "objects_overlap_rule_right": share(row["objects_overlap_right"], n),
+                                 "caption_and_objects_overlap_rule_right": share(row["both_overlap_right"], n)})
     return report
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--labels", nargs="+", required=True, help="labels JSONL files with cot records")
+    parser.add_argument("--objects", action="store_true", help="also the NavGPT object lists of each option")
+    parser.add_argument("--data", default=None, help="data root (default: $DVVLN_DATA or ../shared/data)")
+    parser.add_argument("--split", default="train", help="the R2R split the labelled episodes come from")
     args = parser.parse_args()
     for path in args.labels:
-        print(json.dumps({"labels": path, **signal(read_records(path, tasks=("cot",)))}))
+        records = read_records(path, tasks=("cot",))
+        objects = option_objects(records, resolve_data_root(args.data), args.split) if args.objects else None
+        print(json.dumps({"labels": path, **signal(records, objects)}))
 
 
 if __name__ == "__main__":

@@ -237,6 +237,7 @@ def test_caption_signal_counts_what_the_prompt_text_says_about_the_expert_move()
         record("A", "door", "Stop at the door.", [("go forward", "a door")]),  # a stop: no move
         record("C", "mirror", "Turn left.", [("go forward", "a hall"), ("turn left", "a mirror")], off_path=True),
     ]
+    records = [dict(r, step=step) for step, r in enumerate(records)]
     report = module.signal(records)
     assert report["moves"] == 3
     assert report["forward_rule_move_accuracy"] == round(1 / 3, 4)
@@ -248,6 +249,21 @@ def test_caption_signal_counts_what_the_prompt_text_says_about_the_expert_move()
     assert turn["expert_turn_word_in_instruction"] == 1.0  # left, right
     assert turn["other_turn_word_in_instruction"] == 0.0  # "left" of the third step's C is not in its instruction
     assert report["forward"]["steps"] == 1 and report["forward"]["overlap_rule_right"] == 1.0
+    # the objects of each option (numbered names lose their number): they hold the mirror
+    # and the stairs where the expert goes, so the overlap rule on them alone takes all three
+    listed = {("1", 0): {"B": ["sink"], "C": ["mirror_1"]}, ("1", 1): {"B": [], "C": ["bed"]},
+              ("1", 2): {"B": ["lamp"], "C": [], "D": ["stairs"]}}
+    with_objects = module.signal(records, listed)
+    assert {k: v for k, v in with_objects["turn"].items() if k in turn} == turn  # the caption counts stay
+    assert with_objects["objects_overlap_rule_move_accuracy"] == 1.0
+    # caption and objects: the stairs are in B's caption and D's objects, a tie the forward rule takes
+    assert with_objects["caption_and_objects_overlap_rule_move_accuracy"] == round(2 / 3, 4)
+    turn_objects = with_objects["turn"]
+    assert turn_objects["expert_option_has_objects"] == 1.0 and turn_objects["head_noun_in_expert_objects"] == 1.0
+    assert turn_objects["head_noun_in_other_objects"] == 0.0 and turn_objects["objects_overlap_rule_right"] == 1.0
+    assert with_objects["forward"]["expert_option_has_objects"] == 0.0
+    with pytest.raises(ValueError, match="episode 1 step 2: no objects for the options"):
+        module.signal(records, {key: value for key, value in listed.items() if key != ("1", 2)})
     broken = [record("E", "mirror", "Go.", [("go forward", "a hall")])]
     with pytest.raises(ValueError, match="episode 1 step 0: the expert's letter E"):
         module.signal(broken)

@@ -298,6 +298,47 @@ def test_labels_on_real_r2r_train_slice(real_data, spacy_extractor):
     assert instruction_landmarks >= 0.9 * len(records)
 
 
+@pytest.mark.realdata
+def test_caption_signal_finds_each_options_navgpt_objects_on_real_r2r(real_data, spacy_extractor):
+    import importlib.util
+
+    from dvvln.env.observations import NavGPTObjects
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "caption_signal.py"
+    spec = importlib.util.spec_from_file_location("caption_signal", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    episodes = load_episodes(real_data, "r2r", "train-holdout")[:12]
+    graphs = GraphStore(connectivity_dir(real_data))
+    builder = LabelBuilder(graphs, ObservationBuilder(NavGPTCaptions(real_data, summarized=True)), spacy_extractor,
+                           LexicalMatcher(), LabelConfig(tasks=("cot",)))
+    records = list(builder.records(episodes))
+    found = module.option_objects(records, real_data, "train-holdout")
+    assert set(found) == {(r["episode_id"], r["step"]) for r in records}
+    objects, by_id = NavGPTObjects(real_data), {e.episode_id: e for e in episodes}
+    for record in records:
+        # independent replay: the heading after each move is the move's own heading
+        episode = by_id[record["episode_id"]]
+        graph = graphs.get(episode.scan)
+        heading = episode.start_heading
+        for a, b in zip(episode.reference_path[: record["step"]], episode.reference_path[1 : record["step"] + 1]):
+            heading = graph.heading_elevation(a, b)[0]
+        observation = ObservationBuilder(NavGPTCaptions(real_data), order=record["option_order"]).observe(
+            graph, episode.reference_path[record["step"]], heading)
+        assert found[(record["episode_id"], record["step"])] == {
+            o.letter: objects.objects(episode.scan, observation.viewpoint, o.heading)
+            for o in observation.options if o.letter != "A"}
+    assert any(names for options in found.values() for names in options.values())
+    report = module.signal(records, found)
+    assert 0.0 <= report["objects_overlap_rule_move_accuracy"] <= 1.0
+    assert report["turn"]["expert_option_has_objects"] is not None
+    moved = [dict(records[0], directions=["stop"] + ["go up"] * (len(records[0]["directions"]) - 1))]
+    with pytest.raises(ValueError, match="the replayed options"):
+        module.option_objects(moved, real_data, "train-holdout")
+    with pytest.raises(ValueError, match="episode nowhere: not in the train-holdout split"):
+        module.option_objects([dict(records[0], episode_id="nowhere")], real_data, "train-holdout")
+
+
 def test_llm_extractor_runs_through_a_real_backend_and_falls_back(tmp_path, spacy_extractor):
     import torch
 
