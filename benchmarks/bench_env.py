@@ -16,11 +16,12 @@ import networkx as nx
 
 from dvvln.env import data_root as layout
 from dvvln.env.agents import ForwardHeuristicAgent, run_agent
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.metrics import aggregate
 from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import score_predictions, trajectory_viewpoints
 
 

@@ -30,10 +30,11 @@ from pathlib import Path
 
 import torch
 
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.llm import normbias
 from dvvln.llm.loading import load_causal_lm
 from dvvln.train.data import collate, plan_batches, tokenize_records

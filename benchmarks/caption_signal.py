@@ -30,10 +30,11 @@ import json
 import re
 from typing import Mapping, Optional
 
+from dvvln.env.captions import NavGPTObjects, NoCaptions
 from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTObjects, NoCaptions, ObservationBuilder, option_index, option_letter
+from dvvln.env.observations import ObservationBuilder, option_index, option_letter
 from dvvln.train.data import read_records
 from dvvln.train.labels import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter

@@ -20,9 +20,10 @@ import os
 from pathlib import Path
 
 from dvvln.env import data_root as layout
+from dvvln.env.captions import NoCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NoCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.eval.forward_traces import fill_forward, forward_rule_summary
 from dvvln.eval.runner import read_results
 

@@ -5,8 +5,9 @@ from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.parser import parse_cot, parse_true_false
 from dvvln.agent.selectors import AdaptiveDualSelector, best_index, make_selector
 from dvvln.agent.verification import Candidate
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder, forward_letter
+from dvvln.env.observations import ObservationBuilder, forward_letter
 from tests.scripted import RuleBackend, cot, log, prompt_kind
 
 LETTERS = ["A", "B", "C", "D"]

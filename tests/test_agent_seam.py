@@ -8,11 +8,12 @@ import json
 from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.selectors import make_selector
 from dvvln.env.agents import ForwardHeuristicAgent, NavAgent, RandomWalkAgent, ShortestPathAgent, run_agent
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.data_root import connectivity_dir
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.eval.runner import EvalRunner
 from tests.runner_helpers import rule_backend
 

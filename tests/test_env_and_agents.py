@@ -4,10 +4,11 @@ import math
 import pytest
 
 from dvvln.env.agents import ForwardHeuristicAgent, RandomWalkAgent, ShortestPathAgent, run_agent
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import read_submission, score_predictions, write_submission
 
 

@@ -13,11 +13,12 @@ from dvvln.agent.entities import LexicalEntityExtractor
 from dvvln.agent.navigator import Navigator
 from dvvln.agent.selectors import make_selector
 from dvvln.env.agents import ForwardHeuristicAgent, RandomWalkAgent, run_agent
+from dvvln.env.captions import NavGPTCaptions, NoCaptions
 from dvvln.env.data_root import connectivity_dir
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import NavGPTCaptions, NoCaptions, Observation, ObservationBuilder, Option, forward_letter
+from dvvln.env.observations import Observation, ObservationBuilder, Option, forward_letter
 from dvvln.env.teacher import Teacher
 from dvvln.eval.forward_traces import fill_forward
 from dvvln.train.evaluate import forward_baseline, step_accuracy

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from dvvln.agent.selectors import SELECTOR_NAMES
 from dvvln.cli import app
 from dvvln.cli.common import print_table
-from dvvln.env.observations import CAPTION_LAYOUTS
+from dvvln.env.captions import CAPTION_LAYOUTS
 from dvvln.eval.setup import ENTITY_EXTRACTORS
 
 

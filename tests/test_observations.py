@@ -3,10 +3,9 @@ import math
 
 import pytest
 
+from dvvln.env.captions import MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, sector_index
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import (
-    MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, ObservationBuilder, direction_phrase, option_index, option_letter, sector_index,
-)
+from dvvln.env.observations import ObservationBuilder, direction_phrase, option_index, option_letter
 
 D = math.radians
 
@@ -139,7 +138,8 @@ def test_captions_are_shortened_consistently(line_world):
 
 def test_captions_cannot_read_as_option_letters():
     """A caption "A bedroom ..." after "go back to" used to read like option A."""
-    from dvvln.env.observations import Option, _clean_caption
+    from dvvln.env.captions import _clean_caption
+    from dvvln.env.observations import Option
 
     assert _clean_caption("A bedroom with a bed.") == "a bedroom with a bed"
     assert _clean_caption("TV on a wall") == "TV on a wall"

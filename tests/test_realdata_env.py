@@ -9,9 +9,10 @@ from typer.testing import CliRunner
 
 from dvvln.cli import app
 from dvvln.env import data_root as layout
+from dvvln.env.captions import NavGPTCaptions, NavGPTObjects
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import DIRECTIONS, NavGPTCaptions, NavGPTObjects, ObservationBuilder
+from dvvln.env.observations import DIRECTIONS, ObservationBuilder
 
 pytestmark = pytest.mark.realdata
 

@@ -4,9 +4,10 @@ import pytest
 
 from dvvln.agent.navigator import Navigator, NavigatorConfig
 from dvvln.agent.selectors import make_selector
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.eval.runner import EvalRunner, read_results
 from tests.runner_helpers import rule_backend
 
@@ -212,7 +213,7 @@ def test_avoid_revisits_leaves_out_visited_viewpoints_unless_nothing_else_is_lef
 def test_forward_rule_traces_recomputes_what_a_run_records(line_world, tmp_path):
     import copy
 
-    from dvvln.env.observations import NoCaptions
+    from dvvln.env.captions import NoCaptions
     from dvvln.eval.forward_traces import fill_forward
 
     graphs = GraphStore(line_world / "matterport" / "connectivity")

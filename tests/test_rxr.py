@@ -12,10 +12,11 @@ from typer.testing import CliRunner
 
 from dvvln.cli import app
 from dvvln.cli.evaluate import _print_rows
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import MAX_STEPS, RXR_ENGLISH, load_episodes, load_rxr
 from dvvln.env.graph import GraphStore
 from dvvln.env.nav_env import NavEnv
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import score_predictions
 from dvvln.world import WorldConfig, build_world
 from dvvln.world.episodes import RXR_GUIDE_FIELDS, write_rxr_guide

@@ -35,8 +35,9 @@ def test_metric_reads_the_letter_the_navigator_reads(line_world):
     """The step-accuracy metric and the navigator parse a sample with one parser."""
     from dvvln.agent.navigator import Navigator
     from dvvln.agent.selectors import make_selector
+    from dvvln.env.captions import NavGPTCaptions
     from dvvln.env.graph import GraphStore
-    from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+    from dvvln.env.observations import ObservationBuilder
     from tests.scripted import RuleBackend
 
     graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")

@@ -9,10 +9,11 @@ from pathlib import Path
 import pytest
 
 from dvvln.agent import prompts
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.data_root import connectivity_dir
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.train.entities import SpacyEntityExtractor, occurs_in, parse_entity_list
 from dvvln.train.labels import LabelBuilder, LabelConfig, replay_episode, write_jsonl
 from dvvln.train.matching import LexicalMatcher, MiniLMMatcher, ViewRef, pick_entity
@@ -302,7 +303,7 @@ def test_labels_on_real_r2r_train_slice(real_data, spacy_extractor):
 def test_caption_signal_finds_each_options_navgpt_objects_on_real_r2r(real_data, spacy_extractor):
     import importlib.util
 
-    from dvvln.env.observations import NavGPTObjects
+    from dvvln.env.captions import NavGPTObjects
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "caption_signal.py"
     spec = importlib.util.spec_from_file_location("caption_signal", path)

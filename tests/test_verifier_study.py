@@ -13,12 +13,13 @@ from dvvln.agent.oracle import parse_verifier_spec, verifier_label
 from dvvln.agent.selectors import make_selector
 from dvvln.agent.verification import Candidate, DecisionContext
 from dvvln.env.agents import ShortestPathAgent
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.metrics import SUCCESS_DISTANCE
 from dvvln.env.nav_env import NavEnv
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import NavGPTCaptions, ObservationBuilder
+from dvvln.env.observations import ObservationBuilder
 from dvvln.env.teacher import Teacher
 from dvvln.eval.experiments import run_one
 from dvvln.eval.setup import EvalData, EvalSettings

@@ -470,10 +470,11 @@ def test_bad_config_and_overwrite_are_refused(tmp_path):
 def test_env_loaders_and_oracle_read_the_world(world):
     from dvvln.env import data_root as layout
     from dvvln.env.agents import make_agent, run_agent
+    from dvvln.env.captions import NavCoTCaptions, NavGPTCaptions, NavGPTObjects
     from dvvln.env.datasets import load_episodes
     from dvvln.env.nav_env import NavEnv
     from dvvln.env.objects import BBoxIndex
-    from dvvln.env.observations import NavCoTCaptions, NavGPTCaptions, NavGPTObjects, ObservationBuilder
+    from dvvln.env.observations import ObservationBuilder
 
     store = GraphStore(layout.connectivity_dir(world))
     assert store.scans() == _scans(world)

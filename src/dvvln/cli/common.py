@@ -22,9 +22,10 @@ import typer
 from dvvln.agent.navigator import CANDIDATE_RULES
 from dvvln.agent.selectors import SELECTOR_NAMES
 from dvvln.agent.verification import SALIENCE_RULES
+from dvvln.env.captions import CAPTION_LAYOUTS
 from dvvln.env.data_root import resolve_data_root
 from dvvln.env.datasets import LOADERS
-from dvvln.env.observations import CAPTION_LAYOUTS, OPTION_ORDERS
+from dvvln.env.observations import OPTION_ORDERS
 from dvvln.eval.setup import AUTOCAST_MODES, BACKEND_KINDS, ENTITY_EXTRACTORS, EvalSettings, adapter_option_order
 
 DATA_HELP = "Data root (default: $DVVLN_DATA, else ../shared/data when it exists)."

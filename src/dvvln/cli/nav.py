@@ -12,6 +12,7 @@ import typer
 from dvvln.cli.common import DataOption, choices, data_root_or_exit, fail, print_table
 from dvvln.env import data_root as layout
 from dvvln.env.agents import REFERENCE_AGENTS, make_agent, run_agent
+from dvvln.env.captions import CAPTION_LAYOUTS, NavGPTObjects, caption_source
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, annotation_file, load_annotations, load_episodes
 from dvvln.env.errors import DataFormatError, SubmissionError
@@ -19,7 +20,7 @@ from dvvln.env.graph import GraphStore
 from dvvln.env.metrics import METRIC_KEYS, json_ready, paired_differences
 from dvvln.env.nav_env import NavEnv
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import CAPTION_LAYOUTS, NavGPTObjects, ObservationBuilder, caption_source
+from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import read_submission, score_predictions, write_submission
 
 DatasetOpt = typer.Option("r2r", "--dataset", help="Dataset.", metavar=choices(LOADERS))

@@ -3,7 +3,8 @@
 
 from __future__ import annotations
 
-from dvvln.env.observations import DEFAULT_CAPTION_WORDS, DEFAULT_OPTION_ORDER
+from dvvln.env.captions import DEFAULT_CAPTION_WORDS
+from dvvln.env.observations import DEFAULT_OPTION_ORDER
 
 import json
 from pathlib import Path
@@ -52,10 +53,11 @@ def labels(
     """Build step-wise CoT labels (Prediction / View match / Action) along the reference
     paths and write training records {task, episode_id, step, prompt, target, ...}."""
     from dvvln.env import data_root as layout
+    from dvvln.env.captions import caption_source
     from dvvln.env.datasets import load_episodes
     from dvvln.env.errors import DataFormatError
     from dvvln.env.graph import GraphStore
-    from dvvln.env.observations import ObservationBuilder, caption_source
+    from dvvln.env.observations import ObservationBuilder
     from dvvln.train.entities import LLMEntityExtractor, SpacyEntityExtractor
     from dvvln.train.labels import LabelBuilder, LabelConfig, write_jsonl
     from dvvln.train.matching import make_matcher

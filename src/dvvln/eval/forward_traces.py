@@ -23,7 +23,7 @@ from dvvln.eval.runner import decisions_on_reference_path
 def fill_forward(record: dict, graphs: GraphStore, observer: ObservationBuilder) -> dict:
     """Complete each step of a results record with ``targets`` and ``forward`` (in
     place; returns the record). ``observer`` needs no captions
-    (``dvvln.env.observations.NoCaptions``)."""
+    (``dvvln.env.captions.NoCaptions``)."""
     graph = graphs.get(record["scan"])
     for index, step in enumerate(record["steps"]):
         if "forward" in step and "targets" in step:

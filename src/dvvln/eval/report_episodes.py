@@ -18,10 +18,10 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from dvvln.env import data_root as layout
+from dvvln.env.captions import CaptionSource, caption_source, shorten_caption
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import CaptionSource, caption_source, shorten_caption
 from dvvln.env.submission import score_predictions
 from dvvln.eval.report_plots import mean_interval
 

@@ -18,19 +18,12 @@ from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
 from dvvln.agent.verification import SALIENCE_RULES, MaskedEntityVerifier, TrueFalseVerifier
 from dvvln.env import data_root as layout
+from dvvln.env.captions import DEFAULT_CAPTION_WORDS, NavGPTObjects, caption_source, check_caption_layout
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, Episode, annotation_file, load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.objects import BBoxIndex
-from dvvln.env.observations import (
-    DEFAULT_CAPTION_WORDS,
-    DEFAULT_OPTION_ORDER,
-    NavGPTObjects,
-    ObservationBuilder,
-    caption_source,
-    check_caption_layout,
-    check_option_order,
-)
+from dvvln.env.observations import DEFAULT_OPTION_ORDER, ObservationBuilder, check_option_order
 from dvvln.eval.budget import check_budget
 from dvvln.llm.base import LLMBackend
 

@@ -258,7 +258,7 @@ class HFClipImageScorer:
         self._torch = torch
 
     def image_path(self, view: ViewRef) -> Optional[Path]:
-        from dvvln.env.observations import NavCoTCaptions
+        from dvvln.env.captions import NavCoTCaptions
 
         ix = NavCoTCaptions.view_index(view.heading, view.elevation)
         for ext in ("jpg", "png", "jpeg"):
