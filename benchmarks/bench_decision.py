@@ -33,8 +33,9 @@ from pathlib import Path
 from dvvln.cli.model import parse_autocast
 from dvvln.env.agents import run_agent
 from dvvln.env.nav_env import NavEnv
+from dvvln.eval.backends import make_backend
 from dvvln.eval.experiments import run_one
-from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
+from dvvln.eval.setup import EvalSettings, load_eval_data, make_navigator
 
 
 class ReferencePathFollower:

@@ -45,8 +45,9 @@ def worker(world: Path, episodes: int, out: Path) -> None:
         from dvvln.llm.threads import apply_thread_policy
 
         apply_thread_policy()
+    from dvvln.eval.backends import BackendSpec, build_backend
     from dvvln.eval.experiments import run_one
-    from dvvln.eval.setup import BackendSpec, EvalSettings, build_backend, load_eval_data
+    from dvvln.eval.setup import EvalSettings, load_eval_data
 
     settings = EvalSettings(dataset="r2r", split="val_unseen", limit=episodes, selector="greedy",
                             backend=BackendSpec.of("hf", None, "world"))

@@ -48,7 +48,7 @@ def start_server(model: str | None, adapter: str | None, threads: int, log: Path
     if model:
         command += ["--model", model]
     if adapter:
-        from dvvln.eval.setup import resolve_adapter
+        from dvvln.eval.backends import resolve_adapter
 
         command += ["--adapter", str(resolve_adapter(adapter))]
     proc = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -79,7 +79,7 @@ def vllm_backend(args):
     if _VLLM is None:
         import os
 
-        from dvvln.eval.setup import make_backend
+        from dvvln.eval.backends import make_backend
 
         os.environ.setdefault("VLLM_ENABLE_V1_MULTIPROCESSING", "0")
         _VLLM = make_backend("vllm", model=args.model, adapter=args.adapter, max_model_len=4096)
@@ -88,8 +88,9 @@ def vllm_backend(args):
 
 def measure(kind: str, selector: str, args, root: Path, split: str, workdir: Path, server_url: str | None,
             threads: int = 1) -> dict:
+    from dvvln.eval.backends import make_backend
     from dvvln.eval.experiments import run_one
-    from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend
+    from dvvln.eval.setup import EvalSettings, load_eval_data
 
     settings = EvalSettings(split=split, limit=args.limit, selector=selector, K=args.K, P=args.P, R=args.R,
                             seed=args.seed)

@@ -98,7 +98,7 @@ def main() -> None:
     points = [{**p, **done.get(p["point"], {})} for p in start + curve_points([Path(r) for r in args.runs])]
     greedy_at = None if args.greedy_at is None else set(args.greedy_at.split(","))
     steps = None
-    from dvvln.eval.setup import make_backend
+    from dvvln.eval.backends import make_backend
     from dvvln.train.evaluate import step_accuracy
 
     for point in points:

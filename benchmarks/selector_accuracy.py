@@ -34,7 +34,8 @@ import numpy as np
 from dvvln.agent.selectors import make_selector, most_voted
 from dvvln.agent.verification import SALIENCE_RULES
 from dvvln.env.data_root import resolve_data_root
-from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend, make_navigator
+from dvvln.eval.backends import make_backend
+from dvvln.eval.setup import EvalSettings, load_eval_data, make_navigator
 from dvvln.train.labels import TrajectoryError, replay_episode
 
 

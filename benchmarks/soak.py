@@ -248,9 +248,10 @@ def soak_part(name: str, args, workdir: Path, root: Path, model_path: str, refer
 
 
 def parent(args) -> int:
+    from dvvln.eval.backends import make_backend
     from dvvln.eval.experiments import run_one
     from dvvln.eval.faults import FaultPlan
-    from dvvln.eval.setup import load_eval_data, make_backend
+    from dvvln.eval.setup import load_eval_data
 
     workdir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="dvvln-soak-"))
     workdir.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ import json
 from dvvln.agent.parser import parse_entity_answer
 from dvvln.agent.prompts import normalize_entity
 from dvvln.env.observations import option_index
-from dvvln.eval.setup import make_backend
+from dvvln.eval.backends import make_backend
 from dvvln.llm.choices import score_choices
 from dvvln.train.data import draw_steps, read_records, step_key
 from dvvln.train.evaluate import given_prediction, greedy_outputs, mev_option_ranking, step_accuracy, tfv_pair_ranking

@@ -20,7 +20,8 @@ from dvvln.eval.config import (
     settings_from_mapping,
     settings_mapping,
 )
-from dvvln.eval.setup import BackendSpec, EvalSettings
+from dvvln.eval.backends import BackendSpec
+from dvvln.eval.setup import EvalSettings
 from tests.runner_helpers import rule_backend
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -181,7 +182,7 @@ def scripted(monkeypatch):
         specs.append(spec)
         return rule_backend()
 
-    monkeypatch.setattr("dvvln.eval.setup.build_backend", build)
+    monkeypatch.setattr("dvvln.eval.backends.build_backend", build)
     return specs
 
 
@@ -298,7 +299,7 @@ def test_bad_values_are_one_line_errors_before_anything_loads(command, option, m
     def never(spec):
         raise AssertionError("a backend was built")
 
-    monkeypatch.setattr("dvvln.eval.setup.build_backend", never)
+    monkeypatch.setattr("dvvln.eval.backends.build_backend", never)
     out = tmp_path / "x"
     result = CliRunner().invoke(app, [*command.split(), "--data", str(line_world), "--out", str(out), *option])
     assert result.exit_code == 2, result.output

@@ -40,8 +40,9 @@ from dvvln.eval.faults import (
     fault_counts,
     prompt_letters,
 )
+from dvvln.eval.backends import make_backend
 from dvvln.eval.runner import read_results
-from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend
+from dvvln.eval.setup import EvalSettings, load_eval_data
 from dvvln.llm.scripted import ScriptedBackend
 from tests.conftest import LINE_EDGES, LINE_NODES, write_connectivity
 

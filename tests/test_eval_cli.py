@@ -6,9 +6,10 @@ import pytest
 from typer.testing import CliRunner
 
 from dvvln.cli import app
+from dvvln.eval.backends import resolve_adapter
 from dvvln.eval.experiments import ablate, ablation_markdown
 from dvvln.eval.report import build_report
-from dvvln.eval.setup import EvalSettings, load_eval_data, resolve_adapter
+from dvvln.eval.setup import EvalSettings, load_eval_data
 from tests.runner_helpers import rule_backend
 
 

@@ -6,7 +6,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dvvln.cli import app
-from dvvln.eval.setup import shipped_adapters
+from dvvln.eval.backends import shipped_adapters
 
 pytestmark = pytest.mark.slow
 

@@ -120,7 +120,8 @@ def test_top_logprobs_give_closed_set_probabilities(serve, local):
 
 
 def test_dual_ev_fails_at_start_with_a_chat_server(serve):
-    from dvvln.eval.setup import EvalSettings, make_backend, make_navigator
+    from dvvln.eval.backends import make_backend
+    from dvvln.eval.setup import EvalSettings, make_navigator
 
     server = serve()
     backend = make_backend("openai-chat", base_url=server.url)
@@ -319,7 +320,7 @@ def test_backoff_is_seeded_jittered_and_honours_retry_after():
 
 
 def test_backend_spec_of_the_chat_kind():
-    from dvvln.eval.setup import BackendSpec
+    from dvvln.eval.backends import BackendSpec
 
     spec = BackendSpec(kind="openai-chat", base_url="http://127.0.0.1:9/v1", cache="c", api_key_env="MY_KEY")
     assert spec.use_cache and BackendSpec.of("openai-chat", base_url="u", use_cache=False).use_cache is False

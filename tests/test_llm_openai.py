@@ -171,7 +171,8 @@ def test_serve_command_in_a_subprocess(tiny_dir, local):
 def test_a_served_adapter_lends_its_prompt_settings_to_the_client(server_factory):
     """`--backend openai --adapter r2r` against a server of the merged adapter: the
     weights stay on the server, but prompts and lettering follow the adapter's config."""
-    from dvvln.eval.setup import EvalSettings, make_backend, make_navigator, prompt_example_for
+    from dvvln.eval.backends import make_backend
+    from dvvln.eval.setup import EvalSettings, make_navigator, prompt_example_for
 
     server = server_factory()
     plain = make_backend("openai", base_url=server.url)

@@ -81,8 +81,8 @@ def test_score_matches_the_hf_backend(engine, tiny_dir):
 def test_a_dvvln_adapter_is_merged_for_vllm(tmp_path, tiny_dir):
     """A normBias adapter reaches vLLM merged: its scores follow the adapter."""
     from dvvln.llm import normbias
-    from dvvln.llm.loading import load_causal_lm
     from dvvln.llm.hf import HFBackend
+    from dvvln.llm.loading import load_causal_lm
     from dvvln.llm.tiny import randomize_normbias
     from dvvln.llm.vllm_backend import merged_model_dir
 
@@ -104,8 +104,9 @@ def test_a_dvvln_adapter_is_merged_for_vllm(tmp_path, tiny_dir):
 @pytest.mark.slow
 def test_embedded_model_with_the_shipped_adapter_navigates_a_tiny_world(tmp_path):
     """The real path: dvvln eval's backend factory, embedded SmolLM2 + shipped adapter."""
+    from dvvln.eval.backends import make_backend
     from dvvln.eval.experiments import run_one
-    from dvvln.eval.setup import EvalSettings, load_eval_data, make_backend
+    from dvvln.eval.setup import EvalSettings, load_eval_data
     from dvvln.world import WorldConfig, build_world
 
     root = tmp_path / "world"

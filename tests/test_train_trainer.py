@@ -145,7 +145,8 @@ def test_the_adapter_records_its_option_order_and_evaluation_follows_it(tiny_mod
 
     from dvvln.env.errors import DataFormatError
     from dvvln.env.observations import Observation, Option
-    from dvvln.eval.setup import EvalSettings, adapter_option_order, make_navigator, option_order_for
+    from dvvln.eval.backends import adapter_option_order
+    from dvvln.eval.setup import EvalSettings, make_navigator, option_order_for
 
     records = [dict(json.loads(line), option_order="straight-first") for line in Path(train_file).read_text().splitlines()]
     straight = tmp_path / "straight.jsonl"

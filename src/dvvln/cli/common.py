@@ -26,7 +26,9 @@ from dvvln.env.captions import CAPTION_LAYOUTS
 from dvvln.env.data_root import resolve_data_root
 from dvvln.env.datasets import LOADERS
 from dvvln.env.observations import OPTION_ORDERS
-from dvvln.eval.setup import AUTOCAST_MODES, BACKEND_KINDS, ENTITY_EXTRACTORS, EvalSettings, adapter_option_order
+from dvvln.eval.backends import AUTOCAST_MODES, BACKEND_KINDS, adapter_option_order
+from dvvln.eval.fields import FIELD_KINDS
+from dvvln.eval.setup import ENTITY_EXTRACTORS, EvalSettings
 
 DATA_HELP = "Data root (default: $DVVLN_DATA, else ../shared/data when it exists)."
 DataOption = typer.Option(None, "--data", help=DATA_HELP)
@@ -267,7 +269,8 @@ class Run:
 
     def backend(self):
         """The backend of the settings (loaded now), or a clean exit."""
-        from dvvln.eval.setup import build_backend, check_backend_supports
+        from dvvln.eval.backends import build_backend
+        from dvvln.eval.setup import check_backend_supports
         from dvvln.llm.openai_compat import BackendError
 
         try:
@@ -365,11 +368,8 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
         value = float(value)
     if annotation in (str, int, float, bool) and (
             not isinstance(value, annotation) or (annotation is int and isinstance(value, bool))):
-        fail(f"{where} must be {_KINDS[annotation]}, got {value!r}")
+        fail(f"{where} must be {FIELD_KINDS[annotation]}, got {value!r}")
     return convert(value) if convert else value
-
-
-_KINDS = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
 
 
 def _flatten(settings: Mapping[str, Any]) -> dict:

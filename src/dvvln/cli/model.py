@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from dvvln.cli.common import fail
-from dvvln.eval.setup import AUTOCAST_MODES
+from dvvln.eval.backends import AUTOCAST_MODES
 
 ModelOpt = typer.Option(
     None,
@@ -50,8 +50,8 @@ def _fail(error: Exception) -> None:
 
 
 def _backend(model, adapter, dtype, device, threads, autocast="auto"):
-    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.hf import HFBackend
+    from dvvln.llm.hub import ModelLoadError
 
     if model is None and adapter is None:
         model = "embedded"
@@ -70,8 +70,8 @@ def info(
 ) -> None:
     """Show what is loaded and from where: source, cache, parameters, dtype, adapter."""
     from dvvln.llm import normbias
-    from dvvln.llm.hub import is_embedded_name
     from dvvln.llm.embedded import embedded_cache_dir, embedded_gguf_path, read_cache_record
+    from dvvln.llm.hub import is_embedded_name
 
     backend = _backend(model, adapter, dtype, device, None)
     data = backend.info()
@@ -164,8 +164,8 @@ def score(
 
 def build_cache(force: bool = typer.Option(False, "--force", help="Rebuild even if the cache is current.")) -> None:
     """Convert the embedded GGUF to a cached safetensors copy (done on first use anyway)."""
-    from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.embedded import build_embedded_cache
+    from dvvln.llm.hub import ModelLoadError
 
     try:
         path = build_embedded_cache(force=force)
@@ -181,7 +181,7 @@ def merge(
 ) -> None:
     """Merge an adapter into its base model as one plain checkpoint, for engines that
     load only whole models (`vllm serve OUT`, SGLang, llama.cpp's converter)."""
-    from dvvln.eval.setup import resolve_adapter
+    from dvvln.eval.backends import resolve_adapter
     from dvvln.llm.hub import ModelLoadError
     from dvvln.llm.loading import export_merged_model
 

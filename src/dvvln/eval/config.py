@@ -29,7 +29,9 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional
 
 from dvvln.env.submission import atomic_write_text
-from dvvln.eval.setup import BackendSpec, EvalSettings, check_field, is_secret_option
+from dvvln.eval.backends import BackendSpec, is_secret_option
+from dvvln.eval.fields import check_field
+from dvvln.eval.setup import EvalSettings
 
 CONFIG_FILE = "config.toml"
 #: the tables of commands that take --config, one per command

@@ -40,8 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
+from dvvln.eval.backends import BackendSpec, build_backend
 from dvvln.eval.runner import RESULTS, EvalRunner, repair_tail, check_verifiers, read_results, warn_on_other_numerics
-from dvvln.eval.setup import BackendSpec, EvalData, EvalSettings, build_backend, make_navigator
+from dvvln.eval.setup import EvalData, EvalSettings, make_navigator
 from dvvln.llm.base import TokenUsage
 
 SHARDS_DIR = "shards"
