@@ -21,14 +21,8 @@ from pathlib import Path
 import pytest
 
 from dvvln.agent.prompts import build_navigation_prompt, build_tfv_prompt
-from dvvln.eval.distributed import (
-    SHARDS_DIR,
-    ResultSink,
-    ShardFailed,
-    assign_shards,
-    merge_shard_files,
-    run_sharded,
-)
+from dvvln.eval.backends import make_backend
+from dvvln.eval.distributed import run_sharded
 from dvvln.eval.experiments import run_one
 from dvvln.eval.faults import (
     BackendRetryError,
@@ -40,9 +34,9 @@ from dvvln.eval.faults import (
     fault_counts,
     prompt_letters,
 )
-from dvvln.eval.backends import make_backend
 from dvvln.eval.runner import read_results
 from dvvln.eval.setup import EvalSettings, load_eval_data
+from dvvln.eval.shards import SHARDS_DIR, ResultSink, ShardFailed, assign_shards, merge_shard_files
 from dvvln.llm.scripted import ScriptedBackend
 from tests.conftest import LINE_EDGES, LINE_NODES, write_connectivity
 
