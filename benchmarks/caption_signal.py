@@ -8,7 +8,7 @@ these captions.
 Split as in ``step_accuracy.py``: the moves the forward rule misses (the expert turns)
 and those it takes. Also, at those steps: how often the landmark's head noun is in the
 expert option's caption against the mean other move option, and how often the turn word
-of the expert's direction (left, right, back or around, up, down) is in the instruction
+of the expert's direction (``dvvln.env.cues``: left, right, back, up, down) is in the instruction
 against the other turning options'. On-path cot records only (off-path states are
 skipped). One JSON object per labels file.
 
@@ -31,6 +31,7 @@ import re
 from typing import Mapping, Optional
 
 from dvvln.env.captions import NavGPTObjects, NoCaptions
+from dvvln.env.cues import instruction_cues, turn_word
 from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
@@ -39,14 +40,7 @@ from dvvln.train.data import read_records
 from dvvln.train.labels import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
-TURN_WORDS = {"left": r"\bleft\b", "right": r"\bright\b", "back": r"\b(back|around|behind)\b",
-              "up": r"\b(up|upstairs)\b", "down": r"\b(down|downstairs)\b"}
 _INSTRUCTION = re.compile(r"Instruction: (.*?) Observation:", re.S)
-
-
-def turn_word(direction: str) -> Optional[str]:
-    """The turn word of an option's direction phrase ("turn left" -> left; "go forward": None)."""
-    return next((word for word in TURN_WORDS if word in direction), None)
 
 
 def option_objects(records: list[dict], root, split: str) -> dict[tuple, dict[str, list[str]]]:
@@ -119,16 +113,15 @@ def signal(records: list[dict], objects: Optional[Mapping[tuple, Mapping[str, li
             both = {letter: f"{captions[letter]}, {named[letter]}" for letter in captions}
             row["both_overlap_right"] += overlap_letter(record["landmark"], both, forward) == expert
         found = _INSTRUCTION.search(record["prompt"])
-        instruction = found.group(1).lower() if found else ""
+        cues = set(instruction_cues(found.group(1) if found else ""))
         directions = record.get("directions") or []
         word = turn_word(directions[option_index(expert)]) if len(directions) > option_index(expert) else None
-        row["turn_word_expert"] += word is not None and re.search(TURN_WORDS[word], instruction) is not None
+        row["turn_word_expert"] += word is not None and word in cues
         other_words = [turn_word(d) for i, d in enumerate(directions) if i and option_letter(i) not in (expert, forward)]
         other_words = [w for w in other_words if w]
         if other_words:
             row["with_other_turns"] += 1
-            row["turn_word_other"] += sum(re.search(TURN_WORDS[w], instruction) is not None
-                                          for w in other_words) / len(other_words)
+            row["turn_word_other"] += sum(w in cues for w in other_words) / len(other_words)
     moves = sum(row["steps"] for row in counts.values())
     if not moves:
         raise ValueError("no on-path cot records where the expert moves")

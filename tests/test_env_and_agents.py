@@ -3,7 +3,9 @@ import math
 
 import pytest
 
-from dvvln.env.agents import ForwardHeuristicAgent, RandomWalkAgent, ShortestPathAgent, run_agent
+from dvvln.env.agents import (ForwardHeuristicAgent, InstructionCueAgent, RandomWalkAgent, ShortestPathAgent, make_agent,
+                              run_agent)
+from dvvln.env.cues import instruction_cues, turn_word
 from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
@@ -74,6 +76,34 @@ def test_heuristic_goes_forward_and_stops(line_world):
     assert [p[0] for p in trajectories["7_0"]] == ["A", "B", "C"]
     # from E facing west (4.71 rad): B is ahead, then A/C are left/right; it prefers the smaller turn
     assert [p[0] for p in trajectories["8_0"]][:2] == ["E", "B"]
+
+
+def test_turn_words_of_directions_and_instructions():
+    assert [turn_word(d) for d in ("go forward", "turn left", "turn right", "go back", "go up", "go down", "stop")] == [
+        None, "left", "right", "back", "up", "down", None]
+    assert instruction_cues("Turn AROUND, go upstairs, then left; the leftover sofa is behind you. Walk down.") == [
+        "back", "up", "left", "back", "down"]
+    assert instruction_cues("Walk straight past the sofa.") == []
+
+
+def test_cue_agent_turns_where_the_instructions_next_turn_word_can_be_followed(line_world):
+    def walk(start, heading, instruction, moves, agent=None):
+        episode = Episode("c", "r2r", "scanA", start, heading, instruction, [start], "1", start)
+        env, _, _ = _env(line_world, [episode])
+        return [p[0] for p in run_agent(env, agent or InstructionCueAgent(moves=moves))["c"]]
+
+    # at A the only move is ahead: the word "right" waits, and is used at B, where E is on the right
+    assert walk("A", 0.0, "Walk ahead and turn right at the office, then left.", 2) == ["A", "B", "E"]
+    assert walk("A", 0.0, "Walk ahead and turn right at the office, then left.", 2, ForwardHeuristicAgent(2)) == [
+        "A", "B", "C"]
+    # "around" reads as back; the move back is the one taken
+    assert walk("B", 0.0, "Turn around and stop.", 1) == ["B", "A"]
+    # facing east at B: left is C; "right" then waits at C (no move to the right) and the agent goes on to D
+    assert walk("B", math.pi / 2, "Turn left, then turn right.", 2) == ["B", "C", "D"]
+    # from E facing north the only move, B, is a left turn: it uses "left", so "right" picks C at B
+    assert walk("E", 0.0, "Turn left, then turn right.", 2) == ["E", "B", "C"]
+    assert walk("E", 0.0, "Turn left, then turn right.", 3) == ["E", "B", "C", "D"]  # no words left: the forward rule
+    assert isinstance(make_agent("cue", moves=3), InstructionCueAgent) and make_agent("cue", moves=3).moves == 3
 
 
 def test_avoid_revisits_drops_options_back_and_keeps_letters_gapless(line_world):

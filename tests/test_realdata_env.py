@@ -109,6 +109,23 @@ def test_score_against_a_second_submission_gives_paired_differences(real_data, t
     assert table.exit_code == 0 and "95% paired CI" in table.stdout
 
 
+def test_the_cue_agent_beats_the_forward_heuristic_on_real_r2r(real_data, tmp_path):
+    """Reading only the instruction's turn words pays on real R2R (SR 26.0 against 19.0 on
+    the first 300 val_seen episodes, docs/training.md section 10)."""
+    runner = CliRunner()
+    common = ["score", "--connectivity", str(layout.connectivity_dir(real_data)),
+              "--annotations", str(real_data / "R2R" / "R2R_val_seen.json"), "--partial", "--json"]
+    for agent in ("heuristic", "cue"):
+        result = runner.invoke(app, ["baseline", "--agent", agent, "--data", str(real_data), "--split", "val_seen",
+                                     "--moves", "5", "--limit", "300", "--out", str(tmp_path / f"{agent}.json"),
+                                     "--no-score"])
+        assert result.exit_code == 0, result.output
+    result = runner.invoke(app, [*common, "--preds", str(tmp_path / "cue.json"), "--against", str(tmp_path / "heuristic.json")])
+    assert result.exit_code == 0, result.output
+    difference = json.loads(result.stdout)["minus_against"]["SR"]
+    assert difference[0] >= 5.0 and difference[1] > 0.0  # the paired interval above 0
+
+
 def test_reverie_oracle_object_success(real_data, tmp_path):
     out = tmp_path / "reverie.json"
     result = CliRunner().invoke(app, ["baseline", "--agent", "oracle", "--data", str(real_data), "--dataset", "reverie",

@@ -114,21 +114,22 @@ def _default_bbox(annotations: Path) -> Path:
 
 
 def baseline(
-    agent: str = typer.Option("oracle", "--agent", help="Reference agent: shortest-path oracle, seeded random walk "
-                              "or forward heuristic.", metavar=choices(REFERENCE_AGENTS)),
+    agent: str = typer.Option("oracle", "--agent", help="Reference agent: shortest-path oracle, seeded random walk, "
+                              "forward heuristic, or the forward heuristic that follows the instruction's turn words "
+                              "(cue).", metavar=choices(REFERENCE_AGENTS)),
     data: Optional[Path] = DataOption,
     dataset: str = DatasetOpt,
     split: str = typer.Option("val_seen", "--split", help="Split name, e.g. train, val_seen, val_unseen."),
     annotations: Optional[Path] = typer.Option(None, "--annotations", help="Annotation file overriding the split file."),
     out: Path = typer.Option(..., "--out", help="Where to write the submission JSON."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random walk."),
-    moves: int = typer.Option(4, "--moves", help="Moves before the heuristic agent stops."),
+    moves: int = typer.Option(4, "--moves", help="Moves before the heuristic and cue agents stop."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     captions: str = typer.Option("navgpt-summarized", "--captions", help="Caption layout.",
                                  metavar=choices(CAPTION_LAYOUTS)),
     show_metrics: bool = typer.Option(True, "--score/--no-score", help="Score the run when the split has reference paths."),
 ) -> None:
-    """Run a reference agent (shortest-path oracle, seeded random walk, forward heuristic) and write a submission."""
+    """Run a reference agent (shortest-path oracle, seeded random walk, forward heuristic, cue) and write a submission."""
     if agent not in REFERENCE_AGENTS:
         fail(f"unknown reference agent {agent!r}: choose from {', '.join(REFERENCE_AGENTS)}")
     for name, value in (("--moves", moves), ("--limit", limit)):

@@ -19,6 +19,7 @@ from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
+from dvvln.env.cues import instruction_cues, turn_word
 from dvvln.env.datasets import Episode
 from dvvln.env.nav_env import EpisodeState, NavEnv
 from dvvln.env.observations import Observation, forward_letter
@@ -124,7 +125,56 @@ class ForwardHeuristicAgent:
         return letters
 
 
-REFERENCE_AGENTS = ("oracle", "random", "heuristic")
+CUE_RULE = (
+    "while the instruction has turn words left (dvvln.env.cues.instruction_cues): when the forward "
+    "rule's move has the next word's direction, take it and use the word; else, when an unvisited "
+    "move has that direction, take the one closest to straight ahead and use the word; else take "
+    "the forward rule's move and keep the word for the next step. With no words left, the forward "
+    "rule. Stop after the given number of moves"
+)
+"""The cue agent's rule, in words: what :class:`InstructionCueAgent` does."""
+
+
+class InstructionCueAgent:
+    """Reads only the instruction's direction words (:data:`CUE_RULE`): the forward
+    heuristic, except that it turns where the instruction's next turn word can be
+    followed. No captions, no model: a floor for what reading the instruction gives."""
+
+    name = "cue"
+
+    def __init__(self, moves: int = 5):
+        self.moves = moves
+        self.cues: list[list[str]] = []
+        self.used: list[int] = []
+
+    def reset(self, episodes):
+        self.cues = [instruction_cues(e.instruction) for e in episodes]
+        self.used = [0] * len(episodes)
+
+    def act(self, env, indices, observations):
+        letters = []
+        for index, observation in zip(indices, observations):
+            state = env.states[index]
+            if state.moves >= self.moves:
+                letters.append("A")
+                continue
+            visited = {p[0] for p in state.trajectory}
+            letter = forward_letter(observation, avoid=visited)
+            cues, used = self.cues[index], self.used[index]
+            if used < len(cues):
+                if turn_word(observation.option(letter).direction) == cues[used]:
+                    self.used[index] += 1
+                else:
+                    turns = [o for o in observation.options
+                             if not o.is_stop and o.viewpoint not in visited and turn_word(o.direction) == cues[used]]
+                    if turns:
+                        letter = min(turns, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
+                        self.used[index] += 1
+            letters.append(letter)
+        return letters
+
+
+REFERENCE_AGENTS = ("oracle", "random", "heuristic", "cue")
 
 
 def make_agent(name: str, seed: int = 0, moves: int = 4) -> NavAgent:
@@ -135,6 +185,8 @@ def make_agent(name: str, seed: int = 0, moves: int = 4) -> NavAgent:
         return RandomWalkAgent(seed=seed)
     if name == "heuristic":
         return ForwardHeuristicAgent(moves=moves)
+    if name == "cue":
+        return InstructionCueAgent(moves=moves)
     raise ValueError(f"unknown reference agent {name!r}: choose from {', '.join(REFERENCE_AGENTS)}")
 
 
