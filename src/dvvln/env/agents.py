@@ -114,15 +114,19 @@ class ForwardHeuristicAgent:
         pass
 
     def act(self, env, indices, observations):
-        """The forward rule (env.observations.forward_letter), visited viewpoints last."""
+        """Stop after ``moves`` moves, else :meth:`choose` a move."""
         letters = []
         for index, observation in zip(indices, observations):
             state = env.states[index]
             if state.moves >= self.moves:
                 letters.append("A")
                 continue
-            letters.append(forward_letter(observation, avoid={p[0] for p in state.trajectory}))
+            letters.append(self.choose(index, observation, {p[0] for p in state.trajectory}))
         return letters
+
+    def choose(self, index: int, observation: Observation, visited: set[str]) -> str:
+        """The forward rule (env.observations.forward_letter), visited viewpoints last."""
+        return forward_letter(observation, avoid=visited)
 
 
 CUE_RULE = (
@@ -135,7 +139,7 @@ CUE_RULE = (
 """The cue agent's rule, in words: what :class:`InstructionCueAgent` does."""
 
 
-class InstructionCueAgent:
+class InstructionCueAgent(ForwardHeuristicAgent):
     """Reads only the instruction's direction words (:data:`CUE_RULE`): the forward
     heuristic, except that it turns where the instruction's next turn word can be
     followed. No captions, no model: a floor for what reading the instruction gives."""
@@ -143,7 +147,7 @@ class InstructionCueAgent:
     name = "cue"
 
     def __init__(self, moves: int = 5):
-        self.moves = moves
+        super().__init__(moves)
         self.cues: list[list[str]] = []
         self.used: list[int] = []
 
@@ -151,27 +155,20 @@ class InstructionCueAgent:
         self.cues = [instruction_cues(e.instruction) for e in episodes]
         self.used = [0] * len(episodes)
 
-    def act(self, env, indices, observations):
-        letters = []
-        for index, observation in zip(indices, observations):
-            state = env.states[index]
-            if state.moves >= self.moves:
-                letters.append("A")
-                continue
-            visited = {p[0] for p in state.trajectory}
-            letter = forward_letter(observation, avoid=visited)
-            cues, used = self.cues[index], self.used[index]
-            if used < len(cues):
-                if turn_word(observation.option(letter).direction) == cues[used]:
-                    self.used[index] += 1
-                else:
-                    turns = [o for o in observation.options
-                             if not o.is_stop and o.viewpoint not in visited and turn_word(o.direction) == cues[used]]
-                    if turns:
-                        letter = min(turns, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
-                        self.used[index] += 1
-            letters.append(letter)
-        return letters
+    def choose(self, index: int, observation: Observation, visited: set[str]) -> str:
+        letter = forward_letter(observation, avoid=visited)
+        cues, used = self.cues[index], self.used[index]
+        if used == len(cues):
+            return letter
+        if turn_word(observation.option(letter).direction) == cues[used]:
+            self.used[index] += 1
+            return letter
+        turns = [o for o in observation.options
+                 if not o.is_stop and o.viewpoint not in visited and turn_word(o.direction) == cues[used]]
+        if not turns:
+            return letter
+        self.used[index] += 1
+        return min(turns, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
 
 
 REFERENCE_AGENTS = ("oracle", "random", "heuristic", "cue")
