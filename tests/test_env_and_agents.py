@@ -104,6 +104,7 @@ def test_cue_agent_turns_where_the_instructions_next_turn_word_can_be_followed(l
     assert walk("E", 0.0, "Turn left, then turn right.", 2) == ["E", "B", "C"]
     assert walk("E", 0.0, "Turn left, then turn right.", 3) == ["E", "B", "C", "D"]  # no words left: the forward rule
     assert isinstance(make_agent("cue", moves=3), InstructionCueAgent) and make_agent("cue", moves=3).moves == 3
+    assert make_agent("cue").moves == 5 and make_agent("heuristic").moves == 4
 
 
 def test_avoid_revisits_drops_options_back_and_keeps_letters_gapless(line_world):

@@ -123,7 +123,8 @@ def baseline(
     annotations: Optional[Path] = typer.Option(None, "--annotations", help="Annotation file overriding the split file."),
     out: Path = typer.Option(..., "--out", help="Where to write the submission JSON."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random walk."),
-    moves: int = typer.Option(4, "--moves", help="Moves before the heuristic and cue agents stop."),
+    moves: Optional[int] = typer.Option(None, "--moves", help="Moves before the heuristic (default 4) or cue "
+                                        "(default 5) agent stops."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     captions: str = typer.Option("navgpt-summarized", "--captions", help="Caption layout.",
                                  metavar=choices(CAPTION_LAYOUTS)),

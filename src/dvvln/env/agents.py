@@ -146,7 +146,7 @@ class InstructionCueAgent(ForwardHeuristicAgent):
 
     name = "cue"
 
-    def __init__(self, moves: int = 5):
+    def __init__(self, moves: int = 5):  # chosen on train-holdout (docs/training.md, section 10)
         super().__init__(moves)
         self.cues: list[list[str]] = []
         self.used: list[int] = []
@@ -174,16 +174,17 @@ class InstructionCueAgent(ForwardHeuristicAgent):
 REFERENCE_AGENTS = ("oracle", "random", "heuristic", "cue")
 
 
-def make_agent(name: str, seed: int = 0, moves: int = 4) -> NavAgent:
-    """A reference agent by name (:data:`REFERENCE_AGENTS`)."""
+def make_agent(name: str, seed: int = 0, moves: Optional[int] = None) -> NavAgent:
+    """A reference agent by name (:data:`REFERENCE_AGENTS`); ``moves`` (None: the agent's
+    default, 4 for ``heuristic`` and 5 for ``cue``) applies to those two."""
     if name == "oracle":
         return ShortestPathAgent()
     if name == "random":
         return RandomWalkAgent(seed=seed)
     if name == "heuristic":
-        return ForwardHeuristicAgent(moves=moves)
+        return ForwardHeuristicAgent() if moves is None else ForwardHeuristicAgent(moves=moves)
     if name == "cue":
-        return InstructionCueAgent(moves=moves)
+        return InstructionCueAgent() if moves is None else InstructionCueAgent(moves=moves)
     raise ValueError(f"unknown reference agent {name!r}: choose from {', '.join(REFERENCE_AGENTS)}")
 
 
