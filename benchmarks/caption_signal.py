@@ -31,6 +31,7 @@ import re
 from typing import Mapping, Optional
 
 from dvvln.env.captions import NavGPTObjects, NoCaptions
+from dvvln.agent.prompts import prompt_instruction
 from dvvln.env.cues import instruction_cues, turn_word
 from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
@@ -39,9 +40,6 @@ from dvvln.env.observations import ObservationBuilder, option_index, option_lett
 from dvvln.train.data import read_records
 from dvvln.train.labels import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
-
-_INSTRUCTION = re.compile(r"Instruction: (.*?) Observation:", re.S)
-
 
 def option_objects(records: list[dict], root, split: str) -> dict[tuple, dict[str, list[str]]]:
     """(episode, step) -> letter -> the NavGPT objects of each move option, for the
@@ -112,8 +110,7 @@ def signal(records: list[dict], objects: Optional[Mapping[tuple, Mapping[str, li
             row["objects_overlap_right"] += overlap_letter(record["landmark"], named, forward) == expert
             both = {letter: f"{captions[letter]}, {named[letter]}" for letter in captions}
             row["both_overlap_right"] += overlap_letter(record["landmark"], both, forward) == expert
-        found = _INSTRUCTION.search(record["prompt"])
-        cues = set(instruction_cues(found.group(1) if found else ""))
+        cues = set(instruction_cues(prompt_instruction(record["prompt"])))
         directions = record.get("directions") or []
         word = turn_word(directions[option_index(expert)]) if len(directions) > option_index(expert) else None
         row["turn_word_expert"] += word is not None and word in cues

@@ -18,6 +18,9 @@ the word-overlap rule given the label's landmark takes the expert's move
 the expert goes forward), so that the View match the CoT teaches is one the prompt's
 captions show; stops are thinned by the same share (seeded), so the share of stops
 stays the file's. A step's cot record decides for all of its records.
+``--cue-agrees-only`` does the same with the cue agent's rule
+(``dvvln.train.matching.cue_agrees``: the instruction's next turn word), so every move
+kept is one that following the turn words takes.
 
 ``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
 record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
@@ -34,7 +37,7 @@ import json
 import random
 
 from dvvln.train.data import step_key
-from dvvln.train.matching import overlap_agrees
+from dvvln.train.matching import cue_agrees, overlap_agrees
 
 
 def record_key(record: dict) -> tuple:
@@ -61,6 +64,8 @@ def main() -> None:
                         help="leave out the off-path states (records with off_path: true)")
     parser.add_argument("--overlap-agrees-only", action="store_true",
                         help="keep only the moves the word-overlap rule takes (dvvln.train.matching.overlap_agrees)")
+    parser.add_argument("--cue-agrees-only", action="store_true",
+                        help="keep only the moves the cue agent's rule takes (dvvln.train.matching.cue_agrees)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     tasks = [task for task in args.tasks.split(",") if task]
@@ -70,13 +75,16 @@ def main() -> None:
         parser.error("--whole-steps must be positive and does not combine with --first-step-share")
     if args.first_step_share is not None and not 0.0 <= args.first_step_share <= 1.0:
         parser.error("--first-step-share must lie in [0, 1]")
+    if args.overlap_agrees_only and args.cue_agrees_only:
+        parser.error("--overlap-agrees-only and --cue-agrees-only: choose one rule")
+    agrees = overlap_agrees if args.overlap_agrees_only else cue_agrees if args.cue_agrees_only else None
     excluded = set()
     for path in args.exclude:
         with open(path) as handle:
             excluded.update(record_key(json.loads(line)) for line in handle)
     by_task: dict[str, list[str]] = {task: [] for task in tasks}
     by_step: dict[tuple, list[str]] = {}  # the records of each (episode, step, deviation), for --whole-steps
-    # --overlap-agrees-only: every move and every stop, and the moves left out
+    # --overlap-agrees-only / --cue-agrees-only: every move and every stop, and the moves left out
     move_steps: set[tuple] = set()
     stop_steps: set[tuple] = set()
     disagree: set[tuple] = set()
@@ -92,9 +100,9 @@ def main() -> None:
                 raise SystemExit(f"{args.train} record {number}: no field {missing} (labels from `dvvln labels` carry it)")
             if args.on_path_only and record.get("off_path"):
                 continue
-            if args.overlap_agrees_only and task == "cot":
+            if agrees is not None and task == "cot":
                 (stop_steps if record.get("gt_letter") == "A" else move_steps).add(key)
-                if overlap_agrees(record) is False:
+                if agrees(record) is False:
                     disagree.add(key)
             if task in by_task and (not excluded or record_key(record) not in excluded):
                 by_task[task].append(line)

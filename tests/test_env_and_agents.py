@@ -5,7 +5,7 @@ import pytest
 
 from dvvln.env.agents import (ForwardHeuristicAgent, InstructionCueAgent, RandomWalkAgent, ShortestPathAgent, make_agent,
                               run_agent)
-from dvvln.env.cues import instruction_cues, turn_word
+from dvvln.env.cues import instruction_cues, next_cue, turn_word
 from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import Episode, load_episodes
 from dvvln.env.graph import GraphStore
@@ -84,6 +84,10 @@ def test_turn_words_of_directions_and_instructions():
     assert instruction_cues("Turn AROUND, go upstairs, then left; the leftover sofa is behind you. Walk down.") == [
         "back", "up", "left", "back", "down"]
     assert instruction_cues("Walk straight past the sofa.") == []
+    cues = ["left", "right", "left"]
+    assert next_cue(cues, []) == "left" and next_cue(cues, ["go forward", "turn right"]) == "left"
+    assert next_cue(cues, ["turn left", "go back", "turn right"]) == "left"
+    assert next_cue(cues, ["turn left", "turn right", "turn left"]) is None and next_cue([], []) is None
 
 
 def test_cue_agent_turns_where_the_instructions_next_turn_word_can_be_followed(line_world):

@@ -501,3 +501,56 @@ def test_overlap_rule_and_the_mix_that_keeps_only_the_moves_it_takes(tmp_path):
     failed = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
                              "--whole-steps", "10"], capture_output=True, text=True)
     assert failed.returncode != 0 and f"{labels} record 4: no field 'step'" in failed.stderr
+
+
+def _cue_record(episode: str, step: int, expert: str, instruction: str, history: list[str], directions: list[str],
+                order: str = "straight-first") -> dict:
+    options = [f"{chr(65 + i)}. {d}" + ("" if i == 0 else f" to <room {i}>") for i, d in enumerate(directions)]
+    prompt = prompts.build_navigation_prompt(instruction, options, history)  # with the in-context example
+    return {"task": "cot", "episode_id": episode, "step": step, "gt_letter": expert, "forward": "B",
+            "directions": directions, "option_order": order, "landmark": "room", "prompt": prompt, "target": " x"}
+
+
+def test_cue_rule_on_label_records_and_the_mix_of_the_moves_it_takes(tmp_path):
+    import subprocess
+    import sys
+
+    from dvvln.train.matching import cue_agrees, cue_letter
+
+    turn = ["stop", "go forward", "turn left", "turn right", "turn left"]
+    walk = "Walk ahead, turn left at the sofa, then turn right and stop."
+    first = _cue_record("1", 0, "B", walk, [], turn)
+    # the query's instruction and History, not the in-context example's
+    assert prompts.prompt_instruction(first["prompt"]) == walk
+    later = _cue_record("1", 2, "D", walk, ["go forward to <a hall>", "turn left to <a sofa on the right>"], turn)
+    assert prompts.prompt_history_directions(later["prompt"]) == ["go forward", "turn left"]
+    assert cue_letter(first) == "C"  # the next word is left: the first (least turning) left move
+    assert cue_letter(later) == "D"  # left is used up by the History's second move; right is next
+    used_up = _cue_record("1", 3, "B", walk, ["turn left to <a>", "turn right to <b>"], turn)
+    assert cue_letter(used_up) == "B"  # no words left: the forward rule
+    ahead = _cue_record("1", 0, "B", "Go left.", [], ["stop", "turn left", "turn left"])
+    assert cue_letter(ahead) == "B"  # the forward rule's move has the word's direction
+    assert cue_agrees(first) is False and cue_agrees(later) is True and cue_agrees(dict(first, gt_letter="A")) is None
+    with pytest.raises(ValueError, match="straight-first"):
+        cue_letter(dict(first, option_order="left-to-right"))
+
+    # 40 episodes: a move the rule takes (step 0, C), one it does not (step 1, B where the
+    # rule says C), and a stop; half of the moves disagree, so half of the stops go
+    records = []
+    for e in range(40):
+        records += [_cue_record(str(e), 0, "C", walk, [], turn),
+                    _cue_record(str(e), 1, "B", walk, ["go forward to <a>"], turn),
+                    _cue_record(str(e), 2, "A", walk, ["go forward to <a>", "go forward to <b>"], turn)]
+    labels, out = tmp_path / "labels.jsonl", tmp_path / "cue"
+    write_jsonl(records, labels)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "make_training_mix.py"
+    subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
+                    "--whole-steps", "1000", "--tasks", "cot", "--seed", "3", "--cue-agrees-only"],
+                   check=True, capture_output=True)
+    mix = [json.loads(line) for line in open(f"{out}_train_mix.jsonl")]
+    assert sorted({r["step"] for r in mix}) == [0, 2]
+    assert sum(r["step"] == 0 for r in mix) == 40 and sum(r["step"] == 2 for r in mix) == 20
+    both = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
+                           "--whole-steps", "10", "--cue-agrees-only", "--overlap-agrees-only"],
+                          capture_output=True, text=True)
+    assert both.returncode != 0 and "choose one rule" in both.stderr

@@ -23,7 +23,7 @@ from __future__ import annotations
 import re
 from typing import Sequence
 
-from dvvln.env.observations import option_letter
+from dvvln.env.observations import DIRECTIONS, option_letter
 
 TASKS = ("pred", "vm", "act", "cot", "tfv", "mev")
 """Task names used in the training JSONL: three pretraining tasks, the full CoT and
@@ -101,6 +101,23 @@ def prompt_observation_options(prompt: str) -> list[str]:
     only prompt text, e.g. label records. Empty when the prompt has no observation."""
     found = _QUERY_OBSERVATION.findall(prompt)
     return _OPTION_BOUNDARY.split(found[-1]) if found else []
+
+
+_QUERY_INPUT = re.compile(r"Input: Instruction: (.*?) Observation: \[.*?\] History: (.*?)(?:\nOutput:|$)", re.DOTALL)
+_HISTORY_DIRECTION = re.compile(r"Step \d+\. (" + "|".join(DIRECTIONS) + r") to <")
+
+
+def prompt_instruction(prompt: str) -> str:
+    """The instruction of a prompt's query (after any in-context example); "" when none."""
+    found = _QUERY_INPUT.findall(prompt)
+    return found[-1][0] if found else ""
+
+
+def prompt_history_directions(prompt: str) -> list[str]:
+    """The direction phrases of the moves a prompt's query lists as its History, in order
+    (the inverse of :func:`format_history` as far as directions go)."""
+    found = _QUERY_INPUT.findall(prompt)
+    return _HISTORY_DIRECTION.findall(found[-1][1]) if found else []
 
 
 def option_caption(option: str) -> str:

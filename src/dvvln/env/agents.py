@@ -19,7 +19,7 @@ from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
-from dvvln.env.cues import instruction_cues, turn_word
+from dvvln.env.cues import instruction_cues, next_cue, turn_word
 from dvvln.env.datasets import Episode
 from dvvln.env.nav_env import EpisodeState, NavEnv
 from dvvln.env.observations import Observation, forward_letter
@@ -149,26 +149,22 @@ class InstructionCueAgent(ForwardHeuristicAgent):
     def __init__(self, moves: int = 5):  # chosen on train-holdout (docs/training.md, section 10)
         super().__init__(moves)
         self.cues: list[list[str]] = []
-        self.used: list[int] = []
+        self.taken: list[list[str]] = []
 
     def reset(self, episodes):
         self.cues = [instruction_cues(e.instruction) for e in episodes]
-        self.used = [0] * len(episodes)
+        self.taken = [[] for _ in episodes]
 
     def choose(self, index: int, observation: Observation, visited: set[str]) -> str:
         letter = forward_letter(observation, avoid=visited)
-        cues, used = self.cues[index], self.used[index]
-        if used == len(cues):
-            return letter
-        if turn_word(observation.option(letter).direction) == cues[used]:
-            self.used[index] += 1
-            return letter
-        turns = [o for o in observation.options
-                 if not o.is_stop and o.viewpoint not in visited and turn_word(o.direction) == cues[used]]
-        if not turns:
-            return letter
-        self.used[index] += 1
-        return min(turns, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
+        cue = next_cue(self.cues[index], self.taken[index])
+        if cue is not None and turn_word(observation.option(letter).direction) != cue:
+            turns = [o for o in observation.options
+                     if not o.is_stop and o.viewpoint not in visited and turn_word(o.direction) == cue]
+            if turns:
+                letter = min(turns, key=lambda o: (abs(o.relative_heading), len(o.letter), o.letter)).letter
+        self.taken[index].append(observation.option(letter).direction)
+        return letter
 
 
 REFERENCE_AGENTS = ("oracle", "random", "heuristic", "cue")

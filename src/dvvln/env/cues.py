@@ -11,7 +11,7 @@ and ``benchmarks/caption_signal.py`` read directions through these two functions
 from __future__ import annotations
 
 import re
-from typing import Optional
+from typing import Optional, Sequence
 
 TURN_WORDS = ("left", "right", "back", "up", "down")
 """The turn words, each a word of one direction phrase (``dvvln.env.observations.DIRECTIONS``)."""
@@ -31,3 +31,14 @@ def instruction_cues(instruction: str) -> list[str]:
     """The instruction's turn words in order, synonyms read as their turn word
     ("Turn around, then go up the stairs and left" -> [back, up, left])."""
     return [CUE_SYNONYMS.get(word, word) for word in _CUE.findall(instruction.lower())]
+
+
+def next_cue(cues: Sequence[str], taken: Sequence[str]) -> Optional[str]:
+    """The turn word still to follow after the moves ``taken`` (their direction phrases,
+    in order): each move whose turn word is the next word uses it up. None when all are
+    used."""
+    used = 0
+    for direction in taken:
+        if used < len(cues) and turn_word(direction) == cues[used]:
+            used += 1
+    return cues[used] if used < len(cues) else None

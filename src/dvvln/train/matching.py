@@ -21,7 +21,9 @@ from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
-from dvvln.agent.prompts import option_caption, prompt_observation_options
+from dvvln.agent.prompts import option_caption, prompt_history_directions, prompt_instruction, prompt_observation_options
+from dvvln.env.cues import instruction_cues, next_cue, turn_word
+from dvvln.env.observations import option_index, option_letter
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,33 @@ def overlap_agrees(record: dict) -> Optional[bool]:
         return None
     captions = move_captions(record.get("prompt", ""))
     return bool(captions) and overlap_letter(landmark, captions, forward) == expert
+
+
+def cue_letter(record: dict) -> str:
+    """The cue agent's move (``env.agents.CUE_RULE``) at a labelled step, from the record
+    alone: the instruction's next turn word after the History's moves
+    (``env.cues.next_cue``); the forward rule's letter when it has that direction or no
+    move has it, else the first move that has it (the one that turns least, so records
+    must be lettered straight-first). A record does not say which options were visited,
+    so unlike the agent this may take a move back."""
+    if record.get("option_order") != "straight-first":
+        raise ValueError(f"episode {record.get('episode_id')} step {record.get('step')}: the cue rule needs "
+                         f"straight-first lettering (option_order), not {record.get('option_order')!r}")
+    prompt, directions, forward = record["prompt"], record["directions"], record["forward"]
+    cue = next_cue(instruction_cues(prompt_instruction(prompt)), prompt_history_directions(prompt))
+    if cue is None or turn_word(directions[option_index(forward)]) == cue:
+        return forward
+    turns = [option_letter(i) for i, direction in enumerate(directions) if i and turn_word(direction) == cue]
+    return turns[0] if turns else forward
+
+
+def cue_agrees(record: dict) -> Optional[bool]:
+    """At a labelled step where the expert moves: whether the cue rule (:func:`cue_letter`)
+    takes the expert's letter. None at a stop or for a record without ``gt_letter``."""
+    expert = record.get("gt_letter")
+    if expert in (None, "A"):
+        return None
+    return cue_letter(record) == expert
 
 
 class LexicalMatcher:
