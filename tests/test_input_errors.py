@@ -209,7 +209,7 @@ def test_score_checks_the_scans_it_scores(world, tmp_path):
 def test_baseline_checks_its_options_first(world, tmp_path):
     result = CliRunner().invoke(app, ["baseline", "--data", str(world), "--out", str(tmp_path / "b.json"),
                                       "--agent", "bogus"])
-    _one_line_error(result, "unknown reference agent 'bogus': choose from oracle, random, heuristic")
+    _one_line_error(result, "unknown reference agent 'bogus': choose from oracle, random, heuristic, cue")
     result = CliRunner().invoke(app, ["baseline", "--data", str(world), "--out", str(tmp_path / "b.json"),
                                       "--captions", "bogus"])
     assert result.exit_code == 2 and "unknown caption layout 'bogus'" in result.stderr
