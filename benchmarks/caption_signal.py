@@ -8,9 +8,9 @@ these captions.
 Split as in ``step_accuracy.py``: the moves the forward rule misses (the expert turns)
 and those it takes. Also, at those steps: how often the landmark's head noun is in the
 expert option's caption against the mean other move option, and how often the turn word
-of the expert's direction (``dvvln.env.cues``: left, right, back, up, down) is in the instruction
-against the other turning options'. On-path cot records only (off-path states are
-skipped). One JSON object per labels file.
+of the expert's direction (``dvvln.env.cues``: left, right, back, up, down) is in the
+instruction against the other turning options'. On-path cot records only (off-path
+states are skipped). One JSON object per labels file.
 
 ``--objects`` also asks what NavGPT's object lists (``objects_list``: the objects within
 3 m in the 45-degree sector of each move's heading, ``NavGPTObjects``, which the prompts
@@ -30,8 +30,8 @@ import json
 import re
 from typing import Mapping, Optional
 
-from dvvln.env.captions import NavGPTObjects, NoCaptions
 from dvvln.agent.prompts import prompt_instruction
+from dvvln.env.captions import NavGPTObjects, NoCaptions
 from dvvln.env.cues import instruction_cues, turn_word
 from dvvln.env.data_root import connectivity_dir, resolve_data_root
 from dvvln.env.datasets import load_episodes
@@ -41,20 +41,21 @@ from dvvln.train.data import read_records
 from dvvln.train.labels import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
+
 def option_objects(records: list[dict], root, split: str) -> dict[tuple, dict[str, list[str]]]:
     """(episode, step) -> letter -> the NavGPT objects of each move option, for the
     on-path cot records, from the episodes of ``split`` replayed along their reference
     paths in each record's option order. The options' directions must be the record's."""
     wanted = {(r["episode_id"], r["step"]): r for r in records
               if r.get("task") == "cot" and not r.get("off_path")}
+    orders = {episode_id: r["option_order"] for (episode_id, _), r in wanted.items()}
     episodes = {e.episode_id: e for e in load_episodes(root, "r2r", split)}
     graphs, objects = GraphStore(connectivity_dir(root)), NavGPTObjects(root)
     builders: dict[str, ObservationBuilder] = {}
     found: dict[tuple, dict[str, list[str]]] = {}
-    for episode_id in sorted({key[0] for key in wanted}):
+    for episode_id, order in sorted(orders.items()):
         if episode_id not in episodes:
             raise ValueError(f"episode {episode_id}: not in the {split} split under {root}")
-        order = next(r["option_order"] for key, r in wanted.items() if key[0] == episode_id)
         builder = builders.setdefault(order, ObservationBuilder(NoCaptions(), order=order))
         episode = episodes[episode_id]
         for step, (observation, _, _, _) in enumerate(replay_episode(episode, graphs, builder)):
