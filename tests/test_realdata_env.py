@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from dvvln.cli import app
 from dvvln.env import data_root as layout
-from dvvln.env.captions import NavGPTCaptions, NavGPTObjects
+from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import DIRECTIONS, ObservationBuilder
@@ -55,7 +55,7 @@ def test_headings_agree_with_navgpt_navigable(real_data, graphs):
 
 
 def test_observation_text_for_sample_viewpoints(real_data, graphs):
-    builder = ObservationBuilder(NavGPTCaptions(real_data), NavGPTObjects(real_data))
+    builder = ObservationBuilder(NavGPTCaptions(real_data))
     episodes = load_episodes(real_data, "r2r", "val_seen")
     for episode in episodes[:60:6]:
         graph = graphs.get(episode.scan)

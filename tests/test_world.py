@@ -488,14 +488,18 @@ def test_env_loaders_and_oracle_read_the_world(world):
                 if dataset == "reverie":
                     assert bbox.holds(e.scan, e.goal_viewpoint, e.target_object_id)
     sources = [NavGPTCaptions(world, summarized=True), NavGPTCaptions(world, summarized=False), NavCoTCaptions(world)]
+    objects, named = NavGPTObjects(world), 0
     episodes = load_episodes(world, "r2r", "val_unseen")
     for e in episodes:
         graph = store.get(e.scan)
+        objects.check(e.scan)
         for nb in graph.neighbors(e.start_viewpoint):
             heading, elevation = graph.heading_elevation(e.start_viewpoint, nb)
             for source in sources:
                 assert source.caption(e.scan, e.start_viewpoint, heading, elevation)
-    observer = ObservationBuilder(NavGPTCaptions(world), NavGPTObjects(world))
+            named += bool(objects.objects(e.scan, e.start_viewpoint, heading))
+    assert named > 0
+    observer = ObservationBuilder(NavGPTCaptions(world))
     env = NavEnv(episodes, store, observer)
     trajectories = run_agent(env, make_agent("oracle"))
     for e in episodes:

@@ -12,7 +12,7 @@ import typer
 from dvvln.cli.common import DataOption, choices, data_root_or_exit, fail, print_table
 from dvvln.env import data_root as layout
 from dvvln.env.agents import REFERENCE_AGENTS, make_agent, run_agent
-from dvvln.env.captions import CAPTION_LAYOUTS, NavGPTObjects, caption_source
+from dvvln.env.captions import CAPTION_LAYOUTS, caption_source
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, annotation_file, load_annotations, load_episodes
 from dvvln.env.errors import DataFormatError, SubmissionError
@@ -142,7 +142,7 @@ def baseline(
         if limit is not None:
             episodes = episodes[:limit]
         graphs = GraphStore(layout.connectivity_dir(root))
-        observer = ObservationBuilder(caption_source(root, captions), NavGPTObjects(root))
+        observer = ObservationBuilder(caption_source(root, captions))
         check_episodes(episodes, graphs, annotation_file(root, dataset, split, annotations), observer)
         bbox_index = BBoxIndex(layout.bbox_dir(root)) if dataset.lower() == "reverie" and show_metrics else None
     except (FileNotFoundError, DataFormatError, ValueError) as error:

@@ -11,10 +11,10 @@ from __future__ import annotations
 import math
 import string
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Collection, Optional, Sequence
 
-from dvvln.env.captions import MISSING_CAPTION, CaptionSource, NavGPTObjects, shorten_caption
+from dvvln.env.captions import MISSING_CAPTION, CaptionSource, shorten_caption
 from dvvln.env.graph import NavGraph, wrap_angle
 
 # Direction thresholds (radians). A move whose elevation exceeds ELEVATION_THRESHOLD in
@@ -89,7 +89,6 @@ class Option:
     elevation: float = 0.0
     distance: float = 0.0
     caption_missing: bool = False
-    objects: list[str] = field(default_factory=list)
 
     @property
     def is_stop(self) -> bool:
@@ -169,22 +168,19 @@ class ObservationBuilder:
     likewise it must be the order the adapter was trained on.
     """
 
-    def __init__(self, captions: CaptionSource, objects: Optional[NavGPTObjects] = None,
-                 max_caption_words: Optional[int] = None, order: str = DEFAULT_OPTION_ORDER):
+    def __init__(self, captions: CaptionSource, max_caption_words: Optional[int] = None,
+                 order: str = DEFAULT_OPTION_ORDER):
         self.captions = captions
-        self.objects = objects
         self.max_caption_words = max_caption_words
         self.order = check_option_order(order)
         self.counts: Counter = Counter()
 
     def check(self, scan: str, viewpoints: Sequence[str] = ()) -> None:
-        """Read the scan's caption and object files now: a malformed one is a
-        DataFormatError naming it (missing captions stay counted gaps)."""
+        """Read the scan's caption file now: a malformed one is a DataFormatError
+        naming it (missing captions stay counted gaps)."""
         check = getattr(self.captions, "check", None)
         if check is not None:
             check(scan, viewpoints)
-        if self.objects is not None:
-            self.objects.check(scan)
 
     def observe(self, graph: NavGraph, viewpoint: str, heading: float, allow_moves: bool = True,
                 exclude: Collection[str] = ()) -> Observation:
@@ -216,7 +212,6 @@ class ObservationBuilder:
                 caption_missing = text is None
                 if caption_missing:
                     missing += 1
-                objects = self.objects.objects(graph.scan, viewpoint, absolute) if self.objects else []
                 options.append(
                     Option(
                         letter=option_letter(k), viewpoint=neighbour,
@@ -224,7 +219,7 @@ class ObservationBuilder:
                         caption=MISSING_CAPTION if caption_missing else shorten_caption(text, self.max_caption_words),
                         relative_heading=relative, heading=absolute, elevation=elevation,
                         distance=graph.edge_length(viewpoint, neighbour),
-                        caption_missing=caption_missing, objects=objects,
+                        caption_missing=caption_missing,
                     )
                 )
         self.counts["observations"] += 1

@@ -14,7 +14,7 @@ from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
 from dvvln.agent.verification import SALIENCE_RULES, MaskedEntityVerifier, TrueFalseVerifier
 from dvvln.env import data_root as layout
-from dvvln.env.captions import DEFAULT_CAPTION_WORDS, NavGPTObjects, caption_source, check_caption_layout
+from dvvln.env.captions import DEFAULT_CAPTION_WORDS, caption_source, check_caption_layout
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, Episode, annotation_file, load_episodes
 from dvvln.env.graph import GraphStore
@@ -134,14 +134,14 @@ class EvalData:
 
 def load_eval_data(root: Path, settings: EvalSettings) -> EvalData:
     """The episodes, graphs and observations of a run, every file checked now (the
-    annotations, the connectivity of every scan the episodes need, their caption and
-    object files): a bad one is a DataFormatError or FileNotFoundError naming it,
+    annotations, the connectivity of every scan the episodes need, their caption
+    files): a bad one is a DataFormatError or FileNotFoundError naming it,
     before anything loads a model or writes a result."""
     episodes = load_episodes(root, settings.dataset, settings.split, settings.annotations)
     if settings.limit is not None:
         episodes = episodes[: settings.limit]
     graphs = GraphStore(layout.connectivity_dir(root))
-    observer = ObservationBuilder(caption_source(root, settings.captions), NavGPTObjects(root),
+    observer = ObservationBuilder(caption_source(root, settings.captions),
                                   max_caption_words=settings.caption_words or None,
                                   order=settings.option_order or DEFAULT_OPTION_ORDER)
     check_episodes(episodes, graphs, annotation_file(root, settings.dataset, settings.split, settings.annotations),
