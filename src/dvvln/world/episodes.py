@@ -19,9 +19,10 @@ import numpy as np
 
 from dvvln.env.graph import NavGraph
 from dvvln.world import catalog
+from dvvln.world.goals import realize_reverie
 from dvvln.world.house import STAIRWELL, House
 from dvvln.world.io import dumps, write_text
-from dvvln.world.language import R2R_STYLES, realize_r2r, realize_reverie, realize_rxr_en, realize_rxr_hi
+from dvvln.world.language import R2R_STYLES, realize_r2r, realize_rxr_en, realize_rxr_hi
 from dvvln.world.pathfacts import analyse
 from dvvln.world.visibility import BBOX_RANGE, SceneView
 

@@ -91,7 +91,7 @@ class Recorder:
         return {"mentions": self.mentions, "turns": self.turns, **extra}
 
 
-def _cap(text: str) -> str:
+def capitalize(text: str) -> str:
     return text[:1].upper() + text[1:] if text else text
 
 
@@ -224,7 +224,7 @@ def realize_r2r(facts: PathFacts, r: random.Random, style: str) -> tuple[str, di
     if style == "terse":
         text = ", ".join(clauses + [final]) + "."
         if r.random() < 0.5:
-            text = _cap(text)
+            text = capitalize(text)
     elif style == "narrative":
         opening = ""
         if r.random() < 0.6:
@@ -234,22 +234,22 @@ def realize_r2r(facts: PathFacts, r: random.Random, style: str) -> tuple[str, di
         if opening.endswith(", "):
             text = opening + body
         else:
-            text = opening + _cap(body)
+            text = opening + capitalize(body)
         text += r.choice((". Finally, ", ". Once there, ", ". At the end, ")) + final + "."
     elif style == "casual":
         body = _join(r, clauses, style)
-        text = _cap(body) + r.choice(("; ", ", and ", " and ")) + final + r.choice((".", " there.", "."))
+        text = capitalize(body) + r.choice(("; ", ", and ", " and ")) + final + r.choice((".", " there.", "."))
     elif style == "landmark":
         body = _join(r, clauses, style)
-        text = _cap(body) + ", and " + final + "."
+        text = capitalize(body) + ", and " + final + "."
     else:  # imperative: short sentences
         sentences = []
         i = 0
         while i < len(clauses):
             n = 2 if i + 1 < len(clauses) and r.random() < 0.55 else 1
-            sentences.append(_cap(" and ".join(clauses[i:i + n])))
+            sentences.append(capitalize(" and ".join(clauses[i:i + n])))
             i += n
-        sentences.append(_cap(final))
+        sentences.append(capitalize(final))
         text = ". ".join(sentences) + "."
     return _tidy(text), rec.meta(style=style)
 
@@ -270,7 +270,7 @@ def _tidy(text: str) -> str:
     text = " ".join(text.split())
     text = text.replace(" .", ".").replace("..", ".").replace(" ,", ",")
     parts = text.split(". ")
-    return ". ".join(_cap(p) for p in parts)
+    return ". ".join(capitalize(p) for p in parts)
 
 
 # ---------------------------------------------------------------------------------------
@@ -298,7 +298,7 @@ def realize_rxr_en(facts: PathFacts, r: random.Random, facing: Optional[Obj]) ->
     sentences.append(r.choice(("Finally, ", "", "Once you are there, ")) + final)
     sentences.append(r.choice(("That is your destination", "You have reached the goal", "This is where you end",
                                "You are done")))
-    return _tidy(". ".join(_cap(s) for s in sentences) + "."), rec.meta(style="rxr")
+    return _tidy(". ".join(capitalize(s) for s in sentences) + "."), rec.meta(style="rxr")
 
 
 def _hi_obj(rec: Recorder, obj: Obj, path_index: int, relation: str, r: random.Random) -> str:
@@ -348,98 +348,7 @@ def realize_rxr_hi(facts: PathFacts, r: random.Random) -> tuple[str, dict]:
     else:
         parts.append(f"{_hi_room(rec, facts.goal_room, stop.viewpoint)} mein ruk jaiye")
     text = parts[0] + ". " + ", phir ".join(parts[1:]) + "."
-    return _cap(text), rec.meta(style="hindi")
+    return capitalize(text), rec.meta(style="hindi")
 
 
 # ---------------------------------------------------------------------------------------
-# REVERIE: a goal (room + object + action), not a route
-
-
-def describe_target(house: House, obj: Obj, r: random.Random) -> Optional[tuple[str, str]]:
-    """(target phrase, disambiguator) naming obj uniquely within its room, or None."""
-    same = [o for o in house.objects if o.room == obj.room and o.name == obj.name and o.id != obj.id]
-    name = obj.name
-    if not same:
-        if r.random() < 0.4 and obj.colour:
-            return f"{obj.colour} {name}", "colour"
-        return name, "name"
-    if obj.colour and all(o.colour != obj.colour for o in same):
-        return f"{obj.colour} {name}", "colour"
-    if obj.material and all(o.material != obj.material for o in same):
-        return f"{obj.material} {name}", "material"
-    if obj.parent is not None and all(o.parent is None or house.objects[o.parent].name != house.objects[obj.parent].name
-                                      for o in same):
-        return f"{name} on the {house.objects[obj.parent].name}", "parent"
-    return None
-
-
-def describe_room(house: House, room: int, r: random.Random) -> Optional[tuple[str, dict]]:
-    """(room phrase, facts) naming the room uniquely within the house, or None."""
-    rm = house.rooms[room]
-    word = room_word(rm.type)
-    same = [x for x in house.rooms if x.type == rm.type and x.id != rm.id]
-    n_floors = len(house.floor_z)
-
-    def floor_phrase() -> str:
-        if n_floors == 2 and r.random() < 0.5:
-            return "upstairs" if rm.floor == 1 else "downstairs"
-        if r.random() < 0.5:
-            return f"on level {rm.floor + 1}"
-        return f"on the {catalog.FLOOR_WORDS[rm.floor]} floor"
-
-    if not same:
-        if n_floors > 1 and r.random() < 0.35:
-            fp = floor_phrase()
-            return f"{word} {fp}", {"floor": rm.floor, "floor_phrase": fp}
-        return word, {}
-    if all(x.floor != rm.floor for x in same):
-        fp = floor_phrase()
-        return f"{word} {fp}", {"floor": rm.floor, "floor_phrase": fp}
-    names_here = {o.name for o in house.objects if o.room == room and catalog.OBJECTS[o.name].placement != "on"}
-    names_other = {o.name for x in same for o in house.objects if o.room == x.id}
-    distinct = sorted(names_here - names_other - {"door", "ceiling light"})
-    if distinct:
-        key = r.choice(distinct)
-        return f"{word} with the {key}", {"distinct_object": key}
-    return None
-
-
-def realize_reverie(house: House, obj: Obj, r: random.Random, path_index: int, n: int = 3) -> Optional[list[tuple[str, dict]]]:
-    """n REVERIE goal instructions for a target object, or None when it cannot be named uniquely."""
-    out = []
-    for _ in range(n):
-        target = describe_target(house, obj, r)
-        room = describe_room(house, obj.room, r)
-        if target is None or room is None:
-            return None
-        tphrase, how = target
-        rphrase, rfacts = room
-        verb = r.choice(catalog.OBJECTS[obj.name].verbs)
-        templates = (
-            "Go to the {R} and {V} the {T}",
-            "{V} the {T} in the {R}",
-            "In the {R}, {V} the {T}",
-            "Head to the {R} and {V} the {T} there",
-            "Please {V} the {T} in the {R}",
-            "Walk to the {R} and {V} the {T}",
-            "Could you go to the {R} and {V} the {T}",
-        )
-        text = r.choice(templates).format(R=rphrase, V=verb, T=tphrase)
-        text = _cap(text)
-        if text.startswith("Could you"):
-            text += "?"
-        elif r.random() < 0.5:
-            text += "."
-        meta = {
-            "style": "reverie",
-            "mentions": [
-                {"kind": "object", "id": obj.id, "name": obj.name, "surface": tphrase, "path_index": path_index,
-                 "relation": "target", "disambiguation": how},
-                {"kind": "room", "id": obj.room, "name": house.rooms[obj.room].type, "surface": rphrase,
-                 "path_index": path_index, **rfacts},
-            ],
-            "turns": [],
-            "verb": verb,
-        }
-        out.append((text, meta))
-    return out
