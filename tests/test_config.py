@@ -9,7 +9,7 @@ import typer
 from typer.testing import CliRunner
 
 from dvvln.cli import app
-from dvvln.cli.common import SHARED_OPTIONS, settings_from
+from dvvln.cli.options import SHARED_OPTIONS, settings_from
 from dvvln.cli.evaluate import REAL_DATA_EVAL, next_command
 from dvvln.eval.config import (
     CONFIG_FILE,

@@ -93,7 +93,7 @@ def test_unknown_adapter_is_clear():
 def test_evaluation_letters_options_the_way_the_adapter_was_trained(line_world, tmp_path):
     import shutil
 
-    from dvvln.cli.common import settings_from
+    from dvvln.cli.options import settings_from
 
     assert settings_from({"backend": {"adapter": "world"}}).option_order == "left-to-right"  # records none
     assert settings_from({"backend": {"adapter": "none"}}).option_order is None

@@ -1,6 +1,6 @@
 """`dvvln eval`, `ablate`, `sweep`, `report` and `demo`.
 
-The data, agent and backend options are shared (dvvln.cli.common.SHARED_OPTIONS): every
+The data, agent and backend options are shared (dvvln.cli.options.SHARED_OPTIONS): every
 evaluation command takes the same ones, and all but demo take ``--config FILE``. Each
 run folder records its resolved configuration as OUT/config.toml."""
 
@@ -14,7 +14,8 @@ from typing import Iterator, Optional, Sequence
 
 import typer
 
-from dvvln.cli.common import EXIT_RESUME, Run, evaluation_options, number_list
+from dvvln.cli.common import EXIT_RESUME, number_list
+from dvvln.cli.options import Run, evaluation_options
 from dvvln.eval.budget import BudgetReached
 from dvvln.eval.progress import Reporter, exit_code_of, interrupted_message, reporting, signals_raise
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import typer
 
-from dvvln.cli.common import Run, evaluation_options, fail, number_list
+from dvvln.cli.common import fail, number_list
+from dvvln.cli.options import Run, evaluation_options
 from dvvln.cli.evaluate import OutOpt, QuietOpt, loading_data, loading_model, running
 
 study_app = typer.Typer(help="Studies over many runs of one navigator.", no_args_is_help=True)
