@@ -15,7 +15,7 @@ states are skipped). One JSON object per labels file.
 ``--objects`` also asks what NavGPT's object lists (``objects_list``: the objects within
 3 m in the 45-degree sector of each move's heading, ``NavGPTObjects``, which the prompts
 do not show) would add: each labelled episode is replayed along its reference path
-(``train.labels.replay_episode``, episodes of ``--split`` under ``--data``) to find each
+(``train.replay.replay_episode``, episodes of ``--split`` under ``--data``) to find each
 option's objects; it reports how often an option has any, the head-noun counts on the
 objects, and the overlap rule on the objects alone and on caption and objects together.
 
@@ -38,7 +38,7 @@ from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import ObservationBuilder, option_index, option_letter
 from dvvln.train.data import read_records
-from dvvln.train.labels import replay_episode
+from dvvln.train.replay import replay_episode
 from dvvln.train.matching import content_words, head_noun, move_captions, overlap_letter
 
 

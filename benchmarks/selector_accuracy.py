@@ -36,7 +36,7 @@ from dvvln.agent.verification import SALIENCE_RULES
 from dvvln.env.data_root import resolve_data_root
 from dvvln.eval.backends import make_backend
 from dvvln.eval.setup import EvalSettings, load_eval_data, make_navigator
-from dvvln.train.labels import TrajectoryError, replay_episode
+from dvvln.train.replay import TrajectoryError, replay_episode
 
 
 def paired_interval(rows: list[tuple[str, int]], samples: int = 1000, seed: int = 0) -> tuple[float, list[float]]:

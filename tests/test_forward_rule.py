@@ -22,7 +22,8 @@ from dvvln.env.observations import Observation, ObservationBuilder, Option, forw
 from dvvln.env.teacher import Teacher
 from dvvln.eval.forward_traces import fill_forward
 from dvvln.train.evaluate import forward_baseline, step_accuracy
-from dvvln.train.labels import LabelBuilder, replay_episode
+from dvvln.train.labels import LabelBuilder
+from dvvln.train.replay import replay_episode
 from dvvln.train.matching import LexicalMatcher
 from dvvln.train.offpath import teacher_letter
 from tests.scripted import RuleBackend

@@ -15,7 +15,8 @@ from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import ObservationBuilder
 from dvvln.train.entities import SpacyEntityExtractor, occurs_in, parse_entity_list
-from dvvln.train.labels import LabelBuilder, LabelConfig, replay_episode, write_jsonl
+from dvvln.train.labels import LabelBuilder, LabelConfig, write_jsonl
+from dvvln.train.replay import replay_episode
 from dvvln.train.matching import LexicalMatcher, MiniLMMatcher, ViewRef, pick_entity
 
 from tests.conftest import write_connectivity

@@ -61,7 +61,7 @@ def _view(episode: Episode, observation: Observation, letter: str, builder: Obse
 def off_path_states(episode: Episode, replay: list, graphs: GraphStore, builder: ObservationBuilder,
                     teacher: Teacher, deviations: int, follow: int, seed: int) -> list[OffPathState]:
     """The labelled states of ``deviations`` seeded deviations from the replayed reference path
-    (``replay``: label.replay_episode's steps)."""
+    (``replay``: replay.replay_episode's steps)."""
     rng = random.Random(f"{seed}:off-path:{episode.episode_id}")
     graph = graphs.get(episode.scan)
     moves_at = [t for t, (_, letter, _, _) in enumerate(replay) if letter != "A"]
