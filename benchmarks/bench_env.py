@@ -19,7 +19,6 @@ from dvvln.env.agents import ForwardHeuristicAgent, run_agent
 from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.metrics import aggregate
 from dvvln.env.nav_env import NavEnv
 from dvvln.env.observations import ObservationBuilder
 from dvvln.env.submission import score_predictions, trajectory_viewpoints

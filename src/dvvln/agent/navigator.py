@@ -14,7 +14,7 @@ It is an env ``NavAgent`` (``reset``/``act``), driven by the one episode loop
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
