@@ -22,6 +22,11 @@ stays the file's. A step's cot record decides for all of its records.
 (``dvvln.train.matching.cue_agrees``: the instruction's next turn word), so every move
 kept is one that following the turn words takes.
 
+``--forward-per-turn R`` then keeps at most R forward moves (the expert's letter is
+the forward rule's) per turn (any other move), a seeded draw of them, and thins the
+stops by the share of moves dropped: on R2R's labels forward moves outnumber turns about
+three to two, and after ``--cue-agrees-only`` six to one.
+
 ``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
 record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
 and act for the pretraining stage): the mix shared-prefix packing (``dvvln train
@@ -42,6 +47,22 @@ from dvvln.train.matching import cue_agrees, overlap_agrees
 
 def record_key(record: dict) -> tuple:
     return (record["task"], record.get("episode_id"), record.get("step"), record["prompt"], record["target"])
+
+
+def balance_moves(steps, kinds: dict[tuple, str], forward_per_turn: float, seed: int) -> set[tuple]:
+    """The step keys to drop so that at most ``forward_per_turn`` forward moves remain
+    per turn (a seeded draw), and the stops by the share of moves dropped."""
+    by_kind: dict[str, list[tuple]] = {"stop": [], "forward": [], "turn": []}
+    for key in sorted(steps, key=repr):
+        if key in kinds:
+            by_kind[kinds[key]].append(key)
+    forward, turns, stops = by_kind["forward"], by_kind["turn"], by_kind["stop"]
+    keep_forward = min(len(forward), round(forward_per_turn * len(turns)))
+    drop = set(random.Random(f"{seed}:forward").sample(forward, len(forward) - keep_forward))
+    moves = len(forward) + len(turns)
+    keep_stops = round(len(stops) * (keep_forward + len(turns)) / moves) if moves else len(stops)
+    drop |= set(random.Random(f"{seed}:balance-stops").sample(stops, len(stops) - keep_stops))
+    return drop
 
 
 def main() -> None:
@@ -66,6 +87,8 @@ def main() -> None:
                         help="keep only the moves the word-overlap rule takes (dvvln.train.matching.overlap_agrees)")
     parser.add_argument("--cue-agrees-only", action="store_true",
                         help="keep only the moves the cue agent's rule takes (dvvln.train.matching.cue_agrees)")
+    parser.add_argument("--forward-per-turn", type=float, default=None,
+                        help="keep at most R forward moves per turn (seeded); stops thinned by the same share")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     tasks = [task for task in args.tasks.split(",") if task]
@@ -77,6 +100,8 @@ def main() -> None:
         parser.error("--first-step-share must lie in [0, 1]")
     if args.overlap_agrees_only and args.cue_agrees_only:
         parser.error("--overlap-agrees-only and --cue-agrees-only: choose one rule")
+    if args.forward_per_turn is not None and args.forward_per_turn < 0:
+        parser.error("--forward-per-turn must be >= 0")
     agrees = overlap_agrees if args.overlap_agrees_only else cue_agrees if args.cue_agrees_only else None
     excluded = set()
     for path in args.exclude:
@@ -88,6 +113,7 @@ def main() -> None:
     move_steps: set[tuple] = set()
     stop_steps: set[tuple] = set()
     disagree: set[tuple] = set()
+    kinds: dict[tuple, str] = {}  # stop, forward or turn, from each step's cot record (--forward-per-turn)
     first_step_cot: list[str] = []  # the cot lines taken at an episode's first step
     later_cot: list[str] = []
     with open(args.train) as handle:
@@ -100,6 +126,9 @@ def main() -> None:
                 raise SystemExit(f"{args.train} record {number}: no field {missing} (labels from `dvvln labels` carry it)")
             if args.on_path_only and record.get("off_path"):
                 continue
+            if task == "cot" and "gt_letter" in record:
+                expert = record["gt_letter"]
+                kinds[key] = "stop" if expert == "A" else "forward" if expert == record.get("forward") else "turn"
             if agrees is not None and task == "cot":
                 (stop_steps if record.get("gt_letter") == "A" else move_steps).add(key)
                 if agrees(record) is False:
@@ -117,6 +146,13 @@ def main() -> None:
         thinned = set(random.Random(f"{args.seed}:stops").sample(ordered, len(ordered) - round(kept_share * len(ordered))))
         for key in disagree | thinned:
             by_step.pop(key, None)
+        kept = {line for lines in by_step.values() for line in lines}
+        by_task = {task: [line for line in lines if line in kept] for task, lines in by_task.items()}
+        first_step_cot = [line for line in first_step_cot if line in kept]
+        later_cot = [line for line in later_cot if line in kept]
+    if args.forward_per_turn is not None:
+        for key in balance_moves(by_step, kinds, args.forward_per_turn, args.seed):
+            by_step.pop(key)
         kept = {line for lines in by_step.values() for line in lines}
         by_task = {task: [line for line in lines if line in kept] for task, lines in by_task.items()}
         first_step_cot = [line for line in first_step_cot if line in kept]

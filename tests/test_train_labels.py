@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -551,6 +552,20 @@ def test_cue_rule_on_label_records_and_the_mix_of_the_moves_it_takes(tmp_path):
     mix = [json.loads(line) for line in open(f"{out}_train_mix.jsonl")]
     assert sorted({r["step"] for r in mix}) == [0, 2]
     assert sum(r["step"] == 0 for r in mix) == 40 and sum(r["step"] == 2 for r in mix) == 20
+    # at most half a forward move (step 1, B) per turn (step 0, C): 20 of the 40 forward
+    # moves stay, and the stops fall by the share of moves dropped, 40 * 60 / 80
+    balanced = []
+    for run in range(2):
+        subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels),
+                        "--out", str(out), "--whole-steps", "1000", "--tasks", "cot", "--seed", "3",
+                        "--forward-per-turn", "0.5"], check=True, capture_output=True)
+        balanced.append(open(f"{out}_train_mix.jsonl").read())
+    assert balanced[0] == balanced[1]  # seeded
+    steps = Counter(json.loads(line)["step"] for line in balanced[0].splitlines())
+    assert steps == {0: 40, 1: 20, 2: 30}
+    negative = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels),
+                               "--out", str(out), "--forward-per-turn", "-1"], capture_output=True, text=True)
+    assert negative.returncode != 0 and "--forward-per-turn must be >= 0" in negative.stderr
     both = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(out),
                            "--whole-steps", "10", "--cue-agrees-only", "--overlap-agrees-only"],
                           capture_output=True, text=True)
