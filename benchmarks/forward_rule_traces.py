@@ -25,7 +25,7 @@ from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import ObservationBuilder
 from dvvln.eval.forward_traces import fill_forward, forward_rule_summary
-from dvvln.eval.runner import read_results
+from dvvln.eval.results_file import read_results
 
 
 def main() -> None:

@@ -108,7 +108,7 @@ def child(config_path: str) -> None:
 
 
 def finished_ids(out: Path) -> set[str]:
-    from dvvln.eval.runner import read_results
+    from dvvln.eval.results_file import read_results
 
     done = set(read_results(out / "results.jsonl"))
     shards = out / "shards"

@@ -34,7 +34,7 @@ from dvvln.eval.faults import (
     fault_counts,
     prompt_letters,
 )
-from dvvln.eval.runner import read_results
+from dvvln.eval.results_file import read_results
 from dvvln.eval.setup import EvalSettings, load_eval_data
 from dvvln.eval.shards import SHARDS_DIR, ResultSink, ShardFailed, assign_shards, merge_shard_files
 from dvvln.llm.scripted import ScriptedBackend

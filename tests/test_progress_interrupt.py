@@ -27,7 +27,7 @@ from dvvln.eval.progress import (
     resuming_message,
     signals_raise,
 )
-from dvvln.eval.runner import read_results
+from dvvln.eval.results_file import read_results
 from dvvln.eval.setup import EvalSettings
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py

@@ -8,7 +8,8 @@ from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
 from dvvln.env.observations import ObservationBuilder
-from dvvln.eval.runner import EvalRunner, read_results
+from dvvln.eval.results_file import read_results
+from dvvln.eval.runner import EvalRunner
 from tests.runner_helpers import rule_backend
 
 

@@ -50,7 +50,7 @@ class Job:
         self.episode_ids = {e.episode_id for e in episodes}
 
     def saved(self) -> int:
-        from dvvln.eval.runner import RESULTS, read_results
+        from dvvln.eval.results_file import RESULTS, read_results
 
         return sum(len(self.episode_ids & set(read_results(folder / RESULTS))) for folder in self.folders)
 

@@ -41,7 +41,8 @@ from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence
 
 from dvvln.eval.backends import BackendSpec, build_backend
-from dvvln.eval.runner import RESULTS, EvalRunner, check_verifiers, read_results, warn_on_other_numerics
+from dvvln.eval.results_file import RESULTS, check_verifiers, read_results, warn_on_other_numerics
+from dvvln.eval.runner import EvalRunner
 from dvvln.eval.setup import EvalData, EvalSettings, make_navigator
 from dvvln.eval.shards import SHARDS_DIR, ResultSink, ShardFailed, assign_shards, merge_shard_files, shard_path
 from dvvln.llm.base import TokenUsage
@@ -285,7 +286,7 @@ def run_sharded(
     metrics = runner.finalize()
     metrics["distributed"] = info
     from dvvln.env.submission import atomic_write_json
-    from dvvln.eval.runner import METRICS
+    from dvvln.eval.results_file import METRICS
 
     atomic_write_json(out / METRICS, metrics)
     return metrics

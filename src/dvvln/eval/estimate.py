@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Mapping
 
 from dvvln.eval.budget import Budget, Spent
-from dvvln.eval.runner import RESULTS, read_results
+from dvvln.eval.results_file import RESULTS, read_results
 from dvvln.eval.setup import EvalData, EvalSettings
 from dvvln.llm.base import LLMBackend
 

@@ -82,7 +82,7 @@ def episode_success(folder: Path, data: EvalData) -> dict[str, float]:
     """Per-episode SR (0 or 1) of the run in ``folder``, over this data's episodes only
     (a results file may hold more episodes than this run's: a larger --limit before)."""
     from dvvln.env.submission import score_predictions
-    from dvvln.eval.runner import RESULTS, read_results
+    from dvvln.eval.results_file import RESULTS, read_results
 
     wanted = {e.episode_id for e in data.episodes}
     records = read_results(Path(folder) / RESULTS)

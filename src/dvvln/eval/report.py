@@ -25,7 +25,7 @@ from dvvln.eval.report_plots import (
     COST_FIELDS, PLOTTED, bucket_plot, cost_intervals, interval_bars, metric_interval,
 )
 from dvvln.eval.report_traces import episode_view, viewer
-from dvvln.eval.runner import METRICS, RESULTS, SUBMISSION, read_results
+from dvvln.eval.results_file import METRICS, RESULTS, SUBMISSION, read_results
 
 KEYS = ("SR", "SPL", "NE", "OSR", "nDTW", "SDTW", "CLS", "TL")
 #: the paper's ablation rows, then the added selectors; any other mode comes after them

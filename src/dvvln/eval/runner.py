@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,12 +37,11 @@ from dvvln.env.teacher import Teacher
 from dvvln.eval.budget import Budget, BudgetReached, Spent, cost_totals
 from dvvln.eval.ceiling import teacher_summary
 from dvvln.eval.progress import Reporter, current_reporter, resuming_message
+from dvvln.eval.results_file import (METRICS, RESULTS, SUBMISSION, check_verifiers, read_results, repair_tail,
+                                     warn_on_other_numerics)
 
-RESULTS = "results.jsonl"
 COST_KEYS = ("wall_seconds", "backend_calls", "prompt_tokens", "generated_tokens", "scored_tokens",
              "cached_prompt_tokens", "requests", "cache_hits")
-SUBMISSION = "submission.json"
-METRICS = "metrics.json"
 
 
 def _cost_counters(usage) -> tuple:
@@ -51,36 +49,6 @@ def _cost_counters(usage) -> tuple:
     return (time.perf_counter(), usage.calls, usage.prompt_tokens, usage.generated_tokens,
             usage.scored_tokens, getattr(usage, "cached_prompt_tokens", 0), getattr(usage, "requests", 0),
             getattr(usage, "cache_hits", 0))
-
-
-def read_results(path: Path) -> dict[str, dict]:
-    """Finished episodes from a results file; a torn (unparsable) last line is dropped."""
-    done: dict[str, dict] = {}
-    if not path.is_file():
-        return done
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            if number == len(lines):
-                break  # killed mid-write
-            raise ValueError(f"{path}: line {number} is not valid JSON") from None
-        done.setdefault(record["episode_id"], record)
-    return done
-
-
-def repair_tail(path: Path) -> None:
-    """Cut a torn last line so appended records start on a fresh line."""
-    if not path.is_file():
-        return
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        cut = data.rfind(b"\n") + 1
-        with open(path, "r+b") as handle:
-            handle.truncate(cut)
 
 
 class TracingAgent:
@@ -195,33 +163,6 @@ def decisions_on_reference_path(episodes: Sequence[Episode], done: dict[str, dic
             for key, c in sorted(by_position.items(), key=lambda item: int(item[0].rstrip("+")))
         },
     }
-
-
-def warn_on_other_numerics(results_path: Path, earlier: Iterable[dict], current: set[str],
-                           stacklevel: int = 2) -> None:
-    """Warn when episodes already in a results file were computed on other arithmetic
-    than the backend(s) computing the rest: the two parts may take different
-    trajectories than one uninterrupted run would."""
-    if not current:
-        return
-    counts = Counter(r.get("numerics", "unrecorded") for r in earlier)
-    other = {path: count for path, count in counts.items() if path not in current}
-    if other:
-        listed = ", ".join(f"{count} on {path}" for path, count in sorted(other.items()))
-        running = ", ".join(sorted(current))
-        warnings.warn(f"{results_path}: resuming a run whose finished episodes were computed with other "
-                      f"numerics ({listed}) on a backend running {running}; the rest may take different "
-                      "trajectories than one uninterrupted run would", RuntimeWarning, stacklevel=stacklevel)
-
-
-def check_verifiers(results_path: Path, records: Iterable[dict], verifiers: str) -> None:
-    """Refuse to add episodes to a results file whose episodes another kind of verifier
-    decided: a controlled-verifier run is never mixed into a model run, or the reverse."""
-    other = Counter(r.get("verifiers", "model") for r in records if r.get("verifiers", "model") != verifiers)
-    if other:
-        found = ", ".join(f"{count} by {label}" for label, count in sorted(other.items()))
-        raise ValueError(f"{results_path}: its finished episodes were verified {found}, but this run's "
-                         f"verifiers are {verifiers}: use another --out")
 
 
 class EvalRunner:

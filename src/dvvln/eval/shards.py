@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 from typing import Optional, Sequence
 
-from dvvln.eval.runner import RESULTS, read_results, repair_tail
+from dvvln.eval.results_file import RESULTS, read_results, repair_tail
 
 SHARDS_DIR = "shards"
 
