@@ -188,6 +188,38 @@ def test_verifier_records_are_an_explicit_option(caption_world, spacy_extractor)
     assert again == records
 
 
+def test_move_predictions_name_the_options_move_toward_the_landmark(caption_world, spacy_extractor):
+    episodes = load_episodes(caption_world, "r2r", "train")
+    landmark_form = LabelConfig(tasks=("pred", "cot"), verifier=True, tfv_negatives=2, mev_mask="landmark", seed=3)
+    move_form = LabelConfig(tasks=("pred", "cot"), verifier=True, tfv_negatives=2, mev_mask="landmark", seed=3,
+                            prediction="move")
+    plain = list(_builder(caption_world, spacy_extractor, config=landmark_form).records(episodes))
+    moved = list(_builder(caption_world, spacy_extractor, config=move_form).records(episodes))
+    assert len(plain) == len(moved)
+    cot = {(r["episode_id"], r["step"]): r for r in moved if r["task"] == "cot"}
+    # at B facing -x the expert's C turns right (the geometry of the test above); at the goal A stops
+    assert cot[("2_0", 1)]["target"].startswith(" Prediction: turn right to ")
+    assert cot[("1_0", 3)]["target"] == " Prediction: stop at bedroom. View match: A supports the prediction. Action: A."
+    assert cot[("1_0", 0)]["target"] == (" Prediction: go forward to sofa. View match: B supports the prediction."
+                                         " Action: B.")
+    for before, after in zip(plain, moved):
+        assert before["prompt"].split("Prediction:")[0] == after["prompt"].split("Prediction:")[0]
+        if after["task"] in ("pred", "cot"):
+            direction = after["directions"][ord(after["gt_letter"]) - ord("A")]
+            said = "stop at" if after["gt_letter"] == "A" else f"{direction} to"
+            assert after["target"] == before["target"].replace(" Prediction: ", f" Prediction: {said} ", 1)
+        elif after["task"] == "tfv":
+            letter = after["candidate_letter"]
+            direction = after["directions"][ord(letter) - ord("A")]
+            said = "stop at" if letter == "A" else f"{direction} to"
+            assert f"Prediction: {said} " in after["prompt"] and f"Action: {letter}." in after["prompt"]
+            assert after["target"] == before["target"]
+        else:  # mev: the prompt's candidate and the target stay the entity
+            assert after["target"] == before["target"] and after["prompt"] == before["prompt"]
+    with pytest.raises(ValueError, match="prediction"):
+        LabelConfig(prediction="direction")
+
+
 def test_adjacent_tfv_negatives_are_the_options_lettered_next_to_the_expert(caption_world, spacy_extractor):
     episodes = load_episodes(caption_world, "r2r", "train")
     config = LabelConfig(verifier=True, tfv_negatives=2, tfv_negative_pick="adjacent", seed=3)

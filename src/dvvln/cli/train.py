@@ -41,6 +41,7 @@ def labels(
     mev_entities: int = typer.Option(1, "--mev-entities", help="Masked entities per step for MEV."),
     tfv_negative_pick: str = typer.Option("random", "--tfv-negative-pick", help="TFV False records for: random wrong options, or adjacent (the options lettered next to the expert's, which is what sampled candidates compete with)."),
     mev_mask: str = typer.Option("random", "--mev-mask", help="MEV records mask: random (any instruction entity, expert action) or landmark (the step's landmark, plus wrong actions naming what they lead to)."),
+    prediction: str = typer.Option("landmark", "--prediction", help="What the Prediction names: landmark (the paper's form) or move (the move toward it as the options phrase it: 'turn left to the sofa')."),
     in_context_example: bool = typer.Option(False, "--example/--no-example", help="Put the in-context example into cot prompts (longer, slower training)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     seed: int = typer.Option(0, "--seed", help="Seed of the verifier negative and mask draws (and of --off-path)."),
@@ -71,6 +72,7 @@ def labels(
                 tasks=_split_list(tasks), verifier=verifier, tfv_negatives=tfv_negatives,
                 mev_entities=mev_entities, mev_mask=mev_mask, tfv_negative_pick=tfv_negative_pick,
                 in_context_example=in_context_example, seed=seed, off_path=off_path, off_path_follow=off_path_follow,
+                prediction=prediction,
             )
             job.report.status(f"loading data: {dataset} {split}" + (f", first {limit} episodes" if limit else ""))
             episodes = load_episodes(root, dataset, split, annotations)

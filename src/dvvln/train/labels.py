@@ -8,7 +8,9 @@ heading at t = 0); the env layer renders the lettered observation there. Labels:
   at the last step.
 - Prediction = the instruction entity that best matches the next ground-truth view
   (the caption of the view toward ``path[t+1]``; at the last step the view straight
-  ahead at the goal).
+  ahead at the goal). With ``LabelConfig.prediction = "move"`` (not the paper's form)
+  it names the option's move toward it as well ("turn left to the sofa", "stop at the
+  sofa"), in the CoT, Pred and TFV candidates alike; MEV targets stay the entity.
 
 From one step come records for the three pretraining tasks (pred, vm, act), the full
 CoT (cot) and, as an explicit option that the paper does not use, verifier training
@@ -60,6 +62,7 @@ from dvvln.train.replay import TrajectoryError, replay_episode
 NAVIGATION_TASKS = ("pred", "vm", "act", "cot")
 MEV_MASKS = ("random", "landmark")
 TFV_NEGATIVE_PICKS = ("random", "adjacent")
+PREDICTIONS = ("landmark", "move")
 
 
 @dataclass
@@ -80,6 +83,9 @@ class LabelConfig:
     #: states followed after each wrong move (train.offpath); 0 is expert states only
     off_path: int = 0
     off_path_follow: int = 2
+    #: what the Prediction names: the landmark (the paper's form), or the move toward it
+    #: as the options phrase it ("turn left to the sofa", "stop at the sofa")
+    prediction: str = "landmark"
 
     def __post_init__(self) -> None:
         if self.off_path < 0 or self.off_path_follow < 1:
@@ -91,6 +97,8 @@ class LabelConfig:
             raise ValueError("tfv_negatives and mev_entities must be >= 0")
         if self.mev_mask not in MEV_MASKS:
             raise ValueError(f"unknown mev_mask {self.mev_mask!r}: expected one of {', '.join(MEV_MASKS)}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"unknown prediction {self.prediction!r}: expected one of {', '.join(PREDICTIONS)}")
         if self.tfv_negative_pick not in TFV_NEGATIVE_PICKS:
             raise ValueError(f"unknown tfv_negative_pick {self.tfv_negative_pick!r}: "
                              f"expected one of {', '.join(TFV_NEGATIVE_PICKS)}")
@@ -251,6 +259,14 @@ class LabelBuilder:
             **({"off_path": True, "deviation": step.deviation} if step.deviation is not None else {}),
         }
 
+    def predicted(self, step: StepLabel, landmark: str, letter: str) -> str:
+        """The Prediction a candidate for ``letter`` writes (``LabelConfig.prediction``)."""
+        if self.config.prediction == "landmark":
+            return landmark
+        option = step.observation.option(letter)
+        assert option is not None, letter
+        return f"stop at {landmark}" if option.is_stop else f"{option.direction} to {landmark}"
+
     def navigation_records(self, step: StepLabel) -> list[dict]:
         records = []
         for task in self.config.tasks:
@@ -259,7 +275,8 @@ class LabelBuilder:
                 task, step.episode.instruction, step.option_texts, step.history,
                 in_context_example=self.config.in_context_example and task == "cot",
             )
-            record["target"] = prompts.task_target(task, step.landmark, step.gt_letter)
+            record["target"] = prompts.task_target(task, self.predicted(step, step.landmark, step.gt_letter),
+                                                   step.gt_letter)
             records.append(record)
         return records
 
@@ -291,7 +308,7 @@ class LabelBuilder:
         for step, negatives, masked in plans:
             wrong_landmarks: list[tuple[object, str]] = []
             positive = self._base(step, "tfv")
-            candidate = prompts.cot_target(step.landmark, step.gt_letter).strip()
+            candidate = prompts.cot_target(self.predicted(step, step.landmark, step.gt_letter), step.gt_letter).strip()
             positive.update(
                 candidate_letter=step.gt_letter, label=True,
                 prompt=prompts.build_tfv_prompt(step.episode.instruction, step.option_texts, step.history, candidate),
@@ -305,7 +322,7 @@ class LabelBuilder:
                 else:
                     landmark = step.landmark
                 negative = self._base(step, "tfv")
-                candidate = prompts.cot_target(landmark, option.letter).strip()
+                candidate = prompts.cot_target(self.predicted(step, landmark, option.letter), option.letter).strip()
                 negative.update(
                     candidate_letter=option.letter, label=False,
                     prompt=prompts.build_tfv_prompt(step.episode.instruction, step.option_texts, step.history, candidate),
