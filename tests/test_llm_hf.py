@@ -286,7 +286,11 @@ def test_prefix_store_serves_later_calls_with_the_same_results(tiny_dir):
     for prompt in extended:  # one prompt per call: only the store can share anything
         assert stored.generate([prompt], max_new_tokens=6) == plain.generate([prompt], max_new_tokens=6)
         assert stored.last_usage.cached_prompt_tokens >= 16
-    kwargs = dict(n=3, temperature=1.0, top_p=0.9, max_new_tokens=6, seed=2)
+    # Sampled, the two agree up to float rounding (~1e-6 in a logit: the stored states were
+    # computed at another sequence length). Without a nucleus the draw is an inverse CDF in
+    # vocabulary order, which rounding flips only at a boundary; top-p sorts the random
+    # model's near-uniform probabilities first, where rounding reorders near-ties.
+    kwargs = dict(n=3, temperature=1.0, top_p=1.0, max_new_tokens=6, seed=2)
     assert stored.generate(extended, **kwargs) == plain.generate(extended, **kwargs)
     assert stored.score(extended, [" True", " False"]) == pytest.approx(plain.score(extended, [" True", " False"]), abs=1e-4)
     assert stored.last_usage.cached_prompt_tokens > 0
