@@ -14,7 +14,7 @@ from dvvln.env.captions import NavGPTCaptions
 from dvvln.env.data_root import connectivity_dir
 from dvvln.env.datasets import load_episodes
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import ObservationBuilder
+from dvvln.env.observations import ObservationBuilder, option_index
 from dvvln.train.entities import SpacyEntityExtractor, occurs_in, parse_entity_list
 from dvvln.train.labels import LabelBuilder, LabelConfig, write_jsonl
 from dvvln.train.replay import replay_episode
@@ -202,17 +202,17 @@ def test_move_predictions_name_the_options_move_toward_the_landmark(caption_worl
     assert cot[("1_0", 3)]["target"] == " Prediction: stop at bedroom. View match: A supports the prediction. Action: A."
     assert cot[("1_0", 0)]["target"] == (" Prediction: go forward to sofa. View match: B supports the prediction."
                                          " Action: B.")
+    def said(record: dict, letter: str) -> str:
+        return "stop at" if letter == "A" else f"{record['directions'][option_index(letter)]} to"
+
     for before, after in zip(plain, moved):
         assert before["prompt"].split("Prediction:")[0] == after["prompt"].split("Prediction:")[0]
         if after["task"] in ("pred", "cot"):
-            direction = after["directions"][ord(after["gt_letter"]) - ord("A")]
-            said = "stop at" if after["gt_letter"] == "A" else f"{direction} to"
-            assert after["target"] == before["target"].replace(" Prediction: ", f" Prediction: {said} ", 1)
+            expected = before["target"].replace(" Prediction: ", f" Prediction: {said(after, after['gt_letter'])} ", 1)
+            assert after["target"] == expected
         elif after["task"] == "tfv":
             letter = after["candidate_letter"]
-            direction = after["directions"][ord(letter) - ord("A")]
-            said = "stop at" if letter == "A" else f"{direction} to"
-            assert f"Prediction: {said} " in after["prompt"] and f"Action: {letter}." in after["prompt"]
+            assert f"Prediction: {said(after, letter)} " in after["prompt"] and f"Action: {letter}." in after["prompt"]
             assert after["target"] == before["target"]
         else:  # mev: the prompt's candidate and the target stay the entity
             assert after["target"] == before["target"] and after["prompt"] == before["prompt"]
