@@ -8,7 +8,8 @@ import torch
 from dvvln.agent import prompts
 from dvvln.train.data import collate, tokenize_records
 from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
-from dvvln.train.packing import collate_packed, common_prefix, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.packing import (collate_forest, collate_packed, collate_rows, common_prefix, mask_kind_for, pack_examples,
+                                 packed_loss_sum)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -70,6 +71,14 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
     assert set(packed[2]) == set(unpacked[2]) and len(packed[2]) > 10
     for name, grad in unpacked[2].items():
         assert torch.allclose(packed[2][name], grad, rtol=1e-4, atol=1e-6), name
+    # tree attention over the rows as one forest sequence: the same loss and gradients
+    tree = _loss_and_grads(model, lambda: packed_loss_sum(model, collate_forest(rows), decoder, head,
+                                                          autocast_context("none")))
+    assert tree[1] == unpacked[1] and tree[0] == pytest.approx(unpacked[0], rel=1e-5)
+    assert set(tree[2]) == set(unpacked[2])
+    for name, grad in unpacked[2].items():
+        assert torch.allclose(tree[2][name], grad, rtol=1e-4, atol=1e-6), name
+    assert model.config._attn_implementation == "sdpa"  # switched for the packed pass only
     # and the float (eager) mask gives the same loss
     eager = packed_loss_sum(model, collate_packed(rows, pad, "float"), decoder, head, autocast_context("none"))[0]
     assert float(eager.detach()) == pytest.approx(unpacked[0], rel=1e-5)
@@ -77,8 +86,9 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
     # step is a row, and each MEV record; still the same loss
     capped = pack_examples(records, examples, row_tokens=max(len(e) for e in examples) + 2)
     assert sorted(len(r.members) for r in capped) == [1, 1, 4, 4]
-    loss = packed_loss_sum(model, collate_packed(capped, pad), decoder, head, autocast_context("none"))[0]
-    assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5)
+    for attention in ("dense", "tree"):
+        loss = packed_loss_sum(model, collate_rows(capped, pad, attention), decoder, head, autocast_context("none"))[0]
+        assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5), attention
     # the step layout (row_tokens 0): per step one row, the common beginning once and each
     # record's whole remainder a branch; longer than the trees, the same loss
     flat = pack_examples(records, examples, row_tokens=0)
@@ -89,8 +99,9 @@ def test_packed_and_unpacked_loss_and_gradients_agree(tiny_llama):
             shared = min(common_prefix(ids), min(len(i) for i in ids) - 1)
             assert len(row) == shared + sum(len(i) - shared for i in ids) and len(row.parents) == 1 + len(ids)
     assert sum(len(r) for r in flat) > sum(len(r) for r in capped)
-    loss = packed_loss_sum(model, collate_packed(flat, pad), decoder, head, autocast_context("none"))[0]
-    assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5)
+    for attention in ("dense", "tree"):
+        loss = packed_loss_sum(model, collate_rows(flat, pad, attention), decoder, head, autocast_context("none"))[0]
+        assert float(loss.detach()) == pytest.approx(unpacked[0], rel=1e-5), attention
 
 
 @pytest.mark.parametrize("row_tokens", [0, 1024])
@@ -134,13 +145,84 @@ def test_a_record_sees_only_the_nodes_on_its_path():
     assert [r.members for r in pack_examples(records, examples, min_shared=4, row_tokens=9)] == [[0, 1, 2], [3]]
 
 
+def test_tree_attention_gives_each_token_the_keys_of_the_dense_mask():
+    """Block by block, each query token attends to exactly the row positions the dense
+    tree mask allows it, and the forest sequence lays the rows end to end unpadded."""
+    from dvvln.train.data import Example
+    from dvvln.train.tree_attention import row_blocks
+
+    examples = [Example([1, 2, 3, 4, 5, 6], 4, "cot"), Example([1, 2, 3, 4, 5, 7], 4, "tfv"),
+                Example([1, 2, 3, 4, 8, 9], 4, "mev"), Example([1, 2, 3], 1, "act")]
+    records = [{"episode_id": "e", "step": s} for s in (0, 0, 1)] + [{"step": 0}]
+    rows = pack_examples(records, examples, min_shared=4)
+    dense = collate_packed(rows, 0, "bool")["attention_mask"][:, 0]
+    for r, row in enumerate(rows):
+        blocks = row_blocks(row.node, row.parents)
+        assert [b.start for b in blocks] == [0, *[b.end for b in blocks[:-1]]] and blocks[-1].end == len(row)
+        for block in blocks:
+            for i, query in enumerate(range(block.start, block.end)):
+                allowed = block.mask[i].nonzero().flatten().tolist()
+                assert allowed == dense[r, query, : len(row)].nonzero().flatten().tolist(), (r, query)
+    # the root [1..4] alone, causal; the branches [5], [6], [7], [8, 9] in one masked block
+    assert [(b.start, b.end, b.keys) for b in row_blocks(rows[0].node, rows[0].parents)] == [(0, 4, 4), (4, 9, 9)]
+    assert [(b.start, b.end) for b in row_blocks(rows[1].node, rows[1].parents)] == [(0, 3)]  # one node
+    forest = collate_forest(rows)
+    assert forest["input_ids"].tolist() == [rows[0].input_ids + rows[1].input_ids]
+    assert forest["sources"].tolist() == rows[0].sources + [9 + s for s in rows[1].sources]
+    assert [(s, e) for s, e, _ in forest["tree_layout"].rows] == [(0, 9), (9, 12)]
+    with pytest.raises(ValueError, match="packed attention"):
+        collate_rows(rows, 0, "flex")
+    with pytest.raises(ValueError, match="root node"):
+        row_blocks([1, 1, 0], [-1, 0])
+
+
+def test_attend_is_masked_attention_with_grouped_heads():
+    """The matmul attention of bf16 blocks: PyTorch's attention over the key-value heads
+    repeated for their query heads, through the same mask, values and gradients."""
+    from dvvln.train.tree_attention import attend
+
+    torch.manual_seed(0)
+    q = torch.randn(1, 6, 7, 8, requires_grad=True)
+    k, v = (torch.randn(1, 2, 11, 8, requires_grad=True) for _ in range(2))
+    mask = torch.rand(7, 11) > 0.5
+    mask[:, 0] = True  # every query sees something
+    out = attend(q, k, v, mask, 0.3)
+    grads = torch.autograd.grad(out.square().sum(), (q, k, v))
+    ref = torch.nn.functional.scaled_dot_product_attention(q, k.repeat_interleave(3, 1), v.repeat_interleave(3, 1),
+                                                           attn_mask=mask, scale=0.3)
+    assert torch.allclose(out, ref, atol=1e-5)
+    for got, want in zip(grads, torch.autograd.grad(ref.square().sum(), (q, k, v))):
+        assert torch.allclose(got, want, atol=1e-5)
+
+
+def test_tree_attention_under_bf16_autocast_gives_the_unpacked_loss(tiny_llama):
+    """bf16 (the matmul attention): the packed loss is the unpacked bf16 one up to bf16 rounding."""
+    from dvvln.llm.loading import load_causal_lm
+
+    model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
+    records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
+    examples, _ = tokenize_records(records, tokenizer, max_length=2048)
+    rows = pack_examples(records, examples)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+    decoder, head = model_parts(model)
+    with torch.no_grad():
+        tree = packed_loss_sum(model, collate_forest(rows), decoder, head, autocast_context("bf16"))
+        unpacked = target_loss_sum(model, collate(examples, pad), "bf16")
+        exact = target_loss_sum(model, collate(examples, pad), "none")
+    assert tree[1] == unpacked[1]
+    assert float(tree[0]) == pytest.approx(float(unpacked[0]), rel=2e-2)
+    assert float(tree[0]) != float(exact[0])  # it did run in bf16
+
+
 WEIGHT_FILES = {"normbias": "adapter.safetensors", "lora": "adapter_model.safetensors", "full": "model.safetensors"}
 
 
+@pytest.mark.parametrize("attention", ["tree", "dense"])
 @pytest.mark.parametrize("method", sorted(WEIGHT_FILES))
-def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, method):
+def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, method, attention):
     """One optimizer step over the same records in one micro-batch: the same loss and,
-    after the step, the same weights, for every method; the run records that it packed."""
+    after the step, the same weights, for every method and either packed attention; the
+    run records that it packed."""
     import json
 
     from safetensors.torch import load_file
@@ -155,7 +237,8 @@ def test_a_packed_training_step_equals_the_unpacked_one(tiny_llama, tmp_path, me
     for packing in (False, True):
         config = TrainConfig(train=str(path), out=str(tmp_path / f"packing-{packing}"), model=str(tiny_llama),
                              tasks=("cot", "tfv", "mev"), steps=1, lr=lr, warmup=0, batch_tokens=100_000,
-                             autocast="none", packing=packing, method=method, lora_r=4)
+                             autocast="none", packing=packing, method=method, lora_r=4,
+                             packing_attention=attention)
         results[packing] = train(config, progress=False, log=lambda *_: None)
     assert results[True].final_loss == pytest.approx(results[False].final_loss, rel=1e-5)
     weights = [load_file(str(results[p].adapter / WEIGHT_FILES[method])) for p in (False, True)]
@@ -179,12 +262,18 @@ def test_the_row_cap_keys_a_packed_run_and_zero_keys_as_before():
     assert TrainConfig(**base, packing=True).resume_key()["packing_row_tokens"] == PACKING_ROW_TOKENS
     with pytest.raises(ValueError, match="packing_row_tokens"):
         TrainConfig(**base, packing_row_tokens=-1)
+    # the attention changes the arithmetic: tree keys a run, dense (what earlier packed runs used) does not
+    assert TrainConfig(**base, packing=True).resume_key()["packing_attention"] == "tree"
+    assert "packing_attention" not in TrainConfig(**base, packing=True, packing_attention="dense").resume_key()
+    with pytest.raises(ValueError, match="packing_attention"):
+        TrainConfig(**base, packing=True, packing_attention="flex")
 
 
 @pytest.mark.slow
 def test_packed_rows_give_the_unpacked_loss_on_the_embedded_model():
     """SmolLM2-135M (grouped-query attention, 9 query and 3 key-value heads): two steps'
-    records packed as prefix trees give the loss they give one by one."""
+    records packed as prefix trees give the loss they give one by one, through the dense
+    mask and through tree attention, and under bf16 autocast up to its rounding."""
     from dvvln.llm.loading import load_causal_lm
 
     model, tokenizer = load_causal_lm("embedded", dtype="fp32")
@@ -197,6 +286,12 @@ def test_packed_rows_give_the_unpacked_loss_on_the_embedded_model():
     with torch.no_grad():
         packed = packed_loss_sum(model, collate_packed(rows, pad, mask_kind_for(model)), decoder, head,
                                  autocast_context("none"))
+        tree = packed_loss_sum(model, collate_forest(rows), decoder, head, autocast_context("none"))
         unpacked = target_loss_sum(model, collate(examples, pad))
-    assert packed[1] == unpacked[1]
+        # bf16 autocast: the matmul attention against the model's own (fused) attention
+        tree_bf16 = packed_loss_sum(model, collate_forest(rows), decoder, head, autocast_context("bf16"))
+        unpacked_bf16 = target_loss_sum(model, collate(examples, pad), "bf16")
+    assert packed[1] == tree[1] == unpacked[1]
     assert float(packed[0]) == pytest.approx(float(unpacked[0]), rel=1e-5)
+    assert float(tree[0]) == pytest.approx(float(unpacked[0]), rel=1e-5)
+    assert float(tree_bf16[0]) == pytest.approx(float(unpacked_bf16[0]), rel=1e-2)

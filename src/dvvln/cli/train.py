@@ -13,7 +13,7 @@ from typing import Optional
 import typer
 
 from dvvln.cli.common import EXIT_RESUME, DataOption, data_root_or_exit
-from dvvln.train.config import PACKING_ROW_TOKENS
+from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
 
 
 
@@ -149,6 +149,10 @@ def train(
     packing_row_tokens: int = typer.Option(PACKING_ROW_TOKENS, "--packing-row-tokens",
                                            help="With --packing: the longest row, in tokens (0: one row per "
                                                 "step, its records as flat branches: the step layout)."),
+    packing_attention: str = typer.Option(PACKED_ATTENTION[0], "--packing-attention",
+                                          help="With --packing: tree (the rows end to end, no padding, each row's "
+                                               "root causal and the rest through the tree mask) or dense (padded "
+                                               "rows, a dense tree mask)."),
     recipe: Optional[str] = typer.Option(
         None, "--recipe", help="A named recipe (r2r-full: the one-call GPU run, docs/training.md) that fixes the method, "
         "stages, learning rates, batching and packing and plans its steps to --budget-seconds; of the options above "
@@ -211,6 +215,7 @@ def train(
             val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
             max_resident_gb=max_resident_gb, packing=packing, packing_row_tokens=packing_row_tokens,
+            packing_attention=packing_attention,
             command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [

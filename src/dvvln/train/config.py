@@ -15,6 +15,12 @@ PACKING_ROW_TOKENS = 512
 """Default longest packed row (train.packing): the clusters of one episode share a row up
 to this many tokens."""
 
+PACKED_ATTENTION = ("tree", "dense")
+"""How packed rows attend (train.packing): "tree", the rows of a micro-batch as one
+sequence without padding, each row in two attention calls, its root causal and the rest
+through the tree mask (train.tree_attention); "dense", padded rows through a dense
+(L, L) tree mask."""
+
 
 @dataclass
 class TrainConfig:
@@ -67,6 +73,9 @@ class TrainConfig:
     #: with packing: the longest row; the clusters of one episode share a row up to it
     #: (0: the step layout, one flat row per step's cluster)
     packing_row_tokens: int = PACKING_ROW_TOKENS
+    #: with packing: how the rows attend, one of PACKED_ATTENTION; the same loss up to
+    #: float rounding
+    packing_attention: str = PACKED_ATTENTION[0]
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -86,6 +95,9 @@ class TrainConfig:
             raise ValueError(f"keep_every must be 0 (off) or positive, got {self.keep_every}")
         if self.packing_row_tokens < 0:
             raise ValueError(f"packing_row_tokens must be 0 (one row per step) or positive, got {self.packing_row_tokens}")
+        if self.packing_attention not in PACKED_ATTENTION:
+            raise ValueError(f"unknown packing_attention {self.packing_attention!r}: expected one of "
+                             f"{', '.join(PACKED_ATTENTION)}")
         if self.max_resident_gb is not None and self.max_resident_gb <= 0:
             raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
         self.tasks = tuple(self.tasks)
@@ -102,6 +114,8 @@ class TrainConfig:
         key = {k: (list(data[k]) if isinstance(data[k], tuple) else data[k]) for k in keys}
         if self.packing and self.packing_row_tokens:  # 0, the step layout, is what a key without it meant
             key["packing_row_tokens"] = self.packing_row_tokens
+        if self.packing and self.packing_attention != "dense":  # dense is what a key without it meant
+            key["packing_attention"] = self.packing_attention
         return key
 
 

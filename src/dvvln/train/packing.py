@@ -23,21 +23,25 @@ once, as a node, and each record is a path from the root node to a leaf::
 So the loss and its gradients equal the unpacked ones up to float rounding (tested).
 A step's records that share the navigation prompt form a cluster, and the clusters of
 one episode that begin alike fill rows of at most ``row_tokens`` tokens (pack_examples).
-Longer rows share more, but attention runs over every pair of a row's tokens, masked or
-not. Records without an episode, or sharing nothing, are one-node rows batched under
-the token budget as before.
+Longer rows share more, but below a short root more of their tokens attend through the
+masked block of tree attention (train.tree_attention), where every pair of the row costs,
+masked or not. Records without an episode, or sharing nothing, are one-node rows batched
+under the token budget as before. A micro-batch of rows is collated for tree attention
+(collate_forest: end to end, unpadded) or for a dense (L, L) tree mask (collate_packed).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 
-from dvvln.train.config import PACKING_ROW_TOKENS
+from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
 from dvvln.train.data import Example
+from dvvln.train.tree_attention import TreeLayout, row_blocks, use_tree_attention
 
 MIN_SHARED = 32
 """Tokens two records must share from the start to pack into one row."""
@@ -244,6 +248,34 @@ def collate_packed(rows: Sequence[PackedRow], pad_id: int, mask_kind: str = "boo
             "row_index": row_index, "sources": sources, "targets": targets}
 
 
+def collate_forest(rows: Sequence[PackedRow]) -> dict:
+    """The rows one after another as one sequence (batch of 1, no padding) with their
+    tree layout for tree attention (train.tree_attention), and the loss's sources and
+    targets in that sequence."""
+    layout, ids, positions, sources, targets, offset = [], [], [], [], [], 0
+    for row in rows:
+        layout.append((offset, offset + len(row), row_blocks(row.node, row.parents)))
+        ids.extend(row.input_ids)
+        positions.extend(row.position_ids)
+        sources.extend(offset + s for s in row.sources)
+        targets.extend(row.targets)
+        offset += len(row)
+    return {"input_ids": torch.tensor([ids], dtype=torch.long),
+            "position_ids": torch.tensor([positions], dtype=torch.long),
+            "tree_layout": TreeLayout(layout),
+            "row_index": torch.zeros(len(sources), dtype=torch.long),
+            "sources": torch.tensor(sources, dtype=torch.long), "targets": torch.tensor(targets, dtype=torch.long)}
+
+
+def collate_rows(rows: Sequence[PackedRow], pad_id: int, attention: str, mask_kind: str = "bool") -> dict:
+    """A micro-batch of rows for ``attention``: "tree" (collate_forest) or "dense" (collate_packed)."""
+    if attention == "tree":
+        return collate_forest(rows)
+    if attention == "dense":
+        return collate_packed(rows, pad_id, mask_kind)
+    raise ValueError(f"unknown packed attention {attention!r}: expected one of {', '.join(PACKED_ATTENTION)}")
+
+
 def mask_kind_for(model) -> str:
     """For a dense mask: SDPA takes a boolean one; eager attention adds a float one."""
     base = model.get_base_model() if hasattr(model, "get_base_model") else model
@@ -256,12 +288,17 @@ def packed_loss_sum(model, batch: dict[str, torch.Tensor], decoder, head, autoca
     """Summed cross-entropy over the packed rows' target tokens, and their count."""
     ids = batch["input_ids"].to(device)
     positions = batch["position_ids"].to(device)
-    mask = batch["attention_mask"].to(device)
     rows, sources, targets = (batch[k].to(device) for k in ("row_index", "sources", "targets"))
-    with autocast_context:
+    if "tree_layout" in batch:  # a forest sequence (collate_forest)
+        inputs = {"tree_layout": batch["tree_layout"].to(device)}
+        attention = use_tree_attention(model)
+    else:
+        inputs = {"attention_mask": batch["attention_mask"].to(device)}
+        attention = contextlib.nullcontext()
+    with autocast_context, attention:
         if decoder is not None:
-            hidden = decoder(input_ids=ids, attention_mask=mask, position_ids=positions).last_hidden_state
+            hidden = decoder(input_ids=ids, position_ids=positions, **inputs).last_hidden_state
             logits = head(hidden[rows, sources])
         else:
-            logits = model(input_ids=ids, attention_mask=mask, position_ids=positions).logits[rows, sources]
+            logits = model(input_ids=ids, position_ids=positions, **inputs).logits[rows, sources]
     return F.cross_entropy(logits.float(), targets, reduction="sum"), int(targets.numel())

@@ -94,6 +94,8 @@ def stage_config(recipe: Recipe, stage: Stage, train_file: Path, out: Path, devi
         train=str(train_file), out=str(out / stage.name), model=model, method=recipe.method, stage=stage.name,
         tasks=stage.tasks, init=init, lr=stage.lr, warmup=recipe.warmup, batch_tokens=recipe.tokens_for(device),
         max_length=recipe.max_length, autocast=autocast_for(device), seed=recipe.seed, packing=True, device=device,
+        # tree attention: on CPU; a GPU runs the dense mask in one fused call per layer
+        packing_attention="tree" if device == "cpu" else "dense",
         threads=threads, limit=limit, save_every=10**9, eval_every=10**9, command=command_line(),
     )
 
@@ -104,7 +106,7 @@ def reproduce_command(config: TrainConfig, steps: int) -> str:
              f"--method {config.method}", f"--tasks {','.join(config.tasks)}", f"--steps {steps}",
              f"--lr {config.lr:g}", f"--warmup {config.warmup:g}", f"--batch-tokens {config.batch_tokens}",
              f"--max-length {config.max_length}", f"--autocast {config.autocast}", f"--seed {config.seed}", "--packing",
-             f"--packing-row-tokens {config.packing_row_tokens}",
+             f"--packing-row-tokens {config.packing_row_tokens}", f"--packing-attention {config.packing_attention}",
              f"--device {config.device}",
              f"--save-every {steps}", f"--eval-every {steps}"]
     if config.init:

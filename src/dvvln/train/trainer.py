@@ -47,7 +47,7 @@ from dvvln.train.config import TrainConfig
 from dvvln.train.data import Example, collate, plan_batches, read_records, tasks_for, tokenize_records
 from dvvln.train.loss import autocast_context, evaluate_loss, model_parts, target_loss_sum
 from dvvln.train.optim import make_lr_scheduler, make_optimizer, total_steps_for
-from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.packing import collate_rows, mask_kind_for, pack_examples, packed_loss_sum
 
 
 @dataclass
@@ -207,8 +207,9 @@ def train(
     def micro_loss(batch: Sequence[int]) -> tuple[torch.Tensor, int]:
         chosen = [units[i] for i in batch]
         if config.packing:
-            loss_sum, _ = packed_loss_sum(model, collate_packed(chosen, pad_id, mask_kind), decoder, head,
-                                          autocast_context(config.autocast, config.device), config.device)
+            rows = collate_rows(chosen, pad_id, config.packing_attention, mask_kind)
+            loss_sum, _ = packed_loss_sum(model, rows, decoder, head, autocast_context(config.autocast, config.device),
+                                          config.device)
         else:
             loss_sum, _ = target_loss_sum(model, collate(chosen, pad_id), config.autocast, config.device)
         return loss_sum, sum(len(u) for u in chosen)
