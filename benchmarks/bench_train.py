@@ -2,7 +2,7 @@
 against a naive fp32 loop, measured in the same process on the same examples.
 
     .venv/bin/python benchmarks/bench_train.py [--examples 48] [--episodes 40] [--ablate]
-    .venv/bin/python benchmarks/bench_train.py --packing [--steps 24] [--tfv-negatives 3] [--row-tokens 512,0,1024]
+    .venv/bin/python benchmarks/bench_train.py --packing [--steps 24] [--tfv-negatives 3] [--row-tokens 512,0,1024:dense]
 
 Examples are real CoT step records (R2R train via ../shared/data or $DVVLN_DATA, or a
 synthetic world passed with --data), built with `dvvln.train.labels`.
@@ -42,8 +42,8 @@ from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
 from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
 from dvvln.train.matching import LexicalMatcher
-from dvvln.train.config import PACKING_ROW_TOKENS
-from dvvln.train.packing import collate_packed, mask_kind_for, pack_examples, packed_loss_sum
+from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
+from dvvln.train.packing import collate_rows, mask_kind_for, pack_examples, packed_loss_sum
 
 
 def build_records(root: Path, episodes: int, in_context_example: bool, **label_options) -> list[dict]:
@@ -135,15 +135,19 @@ def measure(configs: list[Config]) -> None:
 class PackedConfig(Config):
     """The same records as shared-prefix rows (train.packing), batched under the same token budget."""
 
-    def __init__(self, name, model, tokenizer, records, *, autocast, batch_tokens, row_tokens):
+    def __init__(self, name, model, tokenizer, records, *, autocast, batch_tokens, row_tokens, attention,
+                 share: bool = True):
         self.name, self.model, self.autocast, self.target_head = name, model, autocast, True
         chosen, _ = tokenize_records(records, tokenizer, max_length=2048)
-        rows = pack_examples(records, chosen, row_tokens=row_tokens)
+        # share=False: every record a one-node row of its own (nothing shared), to tell the
+        # attention function's part from the sharing's
+        rows = pack_examples(records, chosen, row_tokens=row_tokens, **({} if share else {"min_shared": 1 << 30}))
         lengths = [len(r) for r in rows]
         plan = plan_batches(lengths, seed=0, epoch=0, batching="bucket", batch_tokens=max(batch_tokens, max(lengths)),
                             max_batch_size=64)
         kind = mask_kind_for(model)
-        self.batches = [collate_packed([rows[i] for i in b], tokenizer.pad_token_id, kind) for b in plan]
+        self.batches = [dict(collate_rows([rows[i] for i in b], tokenizer.pad_token_id, attention, kind),
+                             real_tokens=sum(lengths[i] for i in b)) for b in plan]
         self.examples, self.mean_len = len(chosen), sum(lengths) / len(lengths)
         self.layout = f"{len(rows)} rows"
         self.optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
@@ -163,7 +167,7 @@ class PackedConfig(Config):
         self.optimizer.step()
         if timed:
             self.seconds += time.perf_counter() - started
-            self.real += int((batch["position_ids"] >= 0).sum())
+            self.real += int(batch["real_tokens"])
             self.padded += batch["input_ids"].numel()
             self.done += 1
         self.peak_gib = max(self.peak_gib, _peak_gib())
@@ -191,17 +195,29 @@ def packing_main(args, root: Path) -> int:
     unpacked = Config("unpacked: bucketed, target head", model, tokenizer, records, batching="bucket",
                       autocast=autocast, target_head=True, examples=len(records), batch_size=8,
                       batch_tokens=args.batch_tokens)
-    caps = [int(c) for c in args.row_tokens.split(",")]
-    packed = [PackedConfig(f"packed: rows <= {cap} tokens", model, tokenizer, records, autocast=autocast,
-                           batch_tokens=args.batch_tokens, row_tokens=cap) for cap in caps]
-    measure([unpacked, *packed])
-    for config in (unpacked, *packed):
+    caps = []  # (row cap, attention) per packed configuration
+    for entry in args.row_tokens.split(","):
+        cap, _, attention = entry.partition(":")
+        if (attention or args.attention) not in PACKED_ATTENTION:
+            raise SystemExit(f"--row-tokens {entry}: attention must be one of {', '.join(PACKED_ATTENTION)}")
+        caps.append((int(cap), attention or args.attention))
+    packed = [PackedConfig(f"packed: rows <= {cap}, {attention}", model, tokenizer, records, autocast=autocast,
+                           batch_tokens=args.batch_tokens, row_tokens=cap, attention=attention)
+              for cap, attention in caps]
+    alone = PackedConfig(f"records alone, {caps[0][1]}", model, tokenizer, records, autocast=autocast,
+                         batch_tokens=args.batch_tokens, row_tokens=caps[0][0], attention=caps[0][1], share=False)
+    measure([unpacked, *packed, alone])
+    for config in (unpacked, *packed, alone):
         r = config.result()
         print(f"{config.name:32s} {r['examples_s']:6.2f} records/s {r['tok_s']:6.0f} tok/s  {r['batches']} batches, "
               f"{config.layout}, mean row {r['mean_len']:.0f} tok  {r['seconds']:6.1f} s  peak {r['peak_gib']:.1f} GiB")
     baseline = unpacked.result()["examples_s"]
-    for cap, config in list(zip(caps, packed))[1:]:
-        print(f"rows <= {cap} tokens: packed/unpacked records per second: {config.result()['examples_s'] / baseline:.2f}")
+    for (cap, attention), config in list(zip(caps, packed))[1:]:
+        print(f"rows <= {cap} tokens, {attention} attention: packed/unpacked records per second: "
+              f"{config.result()['examples_s'] / baseline:.2f}")
+    print(f"the attention alone (every record its own row, {caps[0][1]} attention): records per second "
+          f"{alone.result()['examples_s'] / baseline:.2f}x the unpacked loop; the sharing: packed "
+          f"{packed[0].result()['examples_s'] / alone.result()['examples_s']:.2f}x that")
     print(f"packed/unpacked records per second: {packed[0].result()['examples_s'] / baseline:.2f}")
     return 0
 
@@ -222,6 +238,8 @@ def main() -> int:
     parser.add_argument("--row-tokens", default=str(PACKING_ROW_TOKENS),
                         help="--packing: longest packed row, or a comma list of them measured side by side "
                              "(the last line is the first's ratio)")
+    parser.add_argument("--attention", choices=PACKED_ATTENTION, default=PACKED_ATTENTION[0],
+                        help="--packing: attention of the packed rows where --row-tokens names none (CAP:ATTENTION)")
     parser.add_argument("--autocast", choices=("auto", "on", "off"), default="auto",
                         help="--packing: bf16 autocast (auto: where the CPU has native bf16)")
     args = parser.parse_args()
