@@ -10,8 +10,10 @@ synthetic world passed with --data), built with `dvvln.train.labels`.
 Naive: the prompt with the in-context example (as the agent is prompted), shuffled
 batches of 8 padded to the longest, fp32, transformers' own loss (LM head over every
 position). Optimized: the training prompt without the example, length-bucketed
-batches under a token budget, bf16 autocast with fp32 master weights, LM head on
-target positions only (what `dvvln train` does by default).
+batches under a token budget, bf16 autocast with fp32 master weights where the CPU
+has native bf16 (--autocast auto; on/off force it), LM head on target positions only
+(what `dvvln train` does by default). --ablate measures bf16 autocast on its own
+whatever the CPU.
 
 Reported: examples/s (supervised steps per second, the throughput that decides how
 long a training run takes), tokens/s over real (non-pad) tokens, padding share, peak
@@ -173,18 +175,23 @@ class PackedConfig(Config):
         self.peak_gib = max(self.peak_gib, _peak_gib())
 
 
+def _autocast(args) -> bool:
+    """--autocast as a flag: auto is bf16 where the CPU has native bf16 (as dvvln train)."""
+    from dvvln.llm.numerics import cpu_has_fast_bf16
+
+    return cpu_has_fast_bf16() if args.autocast == "auto" else args.autocast == "on"
+
+
 def packing_main(args, root: Path) -> int:
     """The current loop against the packed one on the same real R2R steps' records: per
     step its CoT record, its TFV records (True, and --tfv-negatives False ones) and its
     MEV record, the shape of a verifier-led training mix."""
-    from dvvln.llm.numerics import cpu_has_fast_bf16
-
     records = build_records(root, args.episodes, in_context_example=False, verifier=True,
                             tfv_negatives=args.tfv_negatives)
     steps = sorted({(r["episode_id"], r["step"]) for r in records})[: args.steps]
     wanted = set(steps)
     records = [r for r in records if (r["episode_id"], r["step"]) in wanted]
-    autocast = cpu_has_fast_bf16() if args.autocast == "auto" else args.autocast == "on"
+    autocast = _autocast(args)
     model, tokenizer = load_causal_lm("embedded", dtype="fp32")
     normbias.apply(model)
     normbias.trainable(model)
@@ -241,7 +248,7 @@ def main() -> int:
     parser.add_argument("--attention", choices=PACKED_ATTENTION, default=PACKED_ATTENTION[0],
                         help="--packing: attention of the packed rows where --row-tokens names none (CAP:ATTENTION)")
     parser.add_argument("--autocast", choices=("auto", "on", "off"), default="auto",
-                        help="--packing: bf16 autocast (auto: where the CPU has native bf16)")
+                        help="bf16 autocast of the optimized and packed loops (auto: where the CPU has native bf16)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -261,7 +268,8 @@ def main() -> int:
           f"{args.examples} examples per configuration")
     common = dict(examples=args.examples, batch_size=args.batch_size, batch_tokens=args.batch_tokens)
     naive = dict(batching="random", autocast=False, target_head=False)
-    best = dict(batching="bucket", autocast=True, target_head=True)
+    autocast = _autocast(args)
+    best = dict(batching="bucket", autocast=autocast, target_head=True)
     specs = [("naive: fp32, example prompts, batch %d, full LM head" % args.batch_size, long_records, naive)]
     if args.ablate:
         specs += [
@@ -271,7 +279,8 @@ def main() -> int:
             ("  naive + short prompts", short_records, naive),
             ("  optimized but example prompts", long_records, best),
         ]
-    specs.append(("optimized: bf16, short prompts, bucketed, target head", short_records, best))
+    specs.append((f"optimized: {'bf16' if autocast else 'fp32'}, short prompts, bucketed, target head", short_records,
+                  best))
     configs = [Config(name, model, tokenizer, records, **options, **common) for name, records, options in specs]
     measure(configs)
     results = [(c.name, c.result()) for c in configs]

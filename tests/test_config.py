@@ -86,6 +86,8 @@ def test_every_documented_option_name_still_works():
     assert {"modes"} <= set(_params("ablate")) and {"ks", "ps", "temperatures"} <= set(_params("sweep"))
     assert {"qualities", "selectors", "model_selectors", "memo", "per_sample"} <= set(_params("study verifiers"))
     assert {"episodes", "modes", "threads", "autocast"} <= set(_params("demo"))
+    # training picks bf16 autocast only where the machine has it fast (train.config.autocast_for)
+    assert _params("train")["autocast"].default == "auto"
 
 
 # -- the backend spec ----------------------------------------------------------------------------

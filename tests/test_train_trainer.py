@@ -422,3 +422,21 @@ def test_a_time_budget_plans_the_steps_and_resume_keeps_them(tiny_model, train_f
     assert again.exit_code == 0, again.output
     assert f"budget: resuming the planned {planned:,} steps" in again.output
     assert json.loads((out / "train_config.json").read_text())["steps"] == planned
+
+
+def test_autocast_auto_picks_bf16_only_where_it_is_fast(monkeypatch, tmp_path):
+    """The default, auto, resolves when the config is made: bf16 on a GPU and on a CPU
+    with native bf16, fp32 elsewhere (emulated bf16 on AVX2 is several times slower);
+    the resolved value is what the run folder and the resume key record."""
+    from dvvln.llm import numerics
+
+    base = dict(train=str(tmp_path / "t.jsonl"), out=str(tmp_path / "run"))
+    for fast, expected in ((True, "bf16"), (False, "none")):
+        monkeypatch.setattr(numerics, "cpu_has_fast_bf16", lambda fast=fast: fast)
+        config = TrainConfig(**base)
+        assert config.autocast == expected and config.resume_key()["autocast"] == expected
+        assert TrainConfig(**base, device="cuda").autocast == "bf16"
+        assert TrainConfig(**base, autocast="none").autocast == "none"
+        assert TrainConfig(**base, autocast="bf16").autocast == "bf16"
+    with pytest.raises(ValueError, match="expected auto, bf16 or none"):
+        TrainConfig(**base, autocast="fp16")

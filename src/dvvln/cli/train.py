@@ -123,7 +123,7 @@ def train(
     batch_size: int = typer.Option(8, "--batch-size", help="Examples per micro-batch for random batching."),
     grad_accum: int = typer.Option(1, "--grad-accum", help="Micro-batches per optimizer step."),
     max_length: int = typer.Option(1024, "--max-length", help="Longest example in tokens (prompts are cut from the left)."),
-    autocast: str = typer.Option("bf16", "--autocast", help="bf16 (fp32 weights, bf16 compute; 2x on CPUs with AMX/AVX512-BF16) or none."),
+    autocast: str = typer.Option("auto", "--autocast", help="bf16 (fp32 weights, bf16 compute; 2x on CPUs with AMX/AVX512-BF16), none (fp32), or auto: bf16 on a GPU or a CPU with native bf16, none elsewhere."),
     seed: int = typer.Option(0, "--seed", help="Seed of data order and initialisation."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint in --out (same step, same data order)."),
     save_every: int = typer.Option(200, "--save-every", help="Checkpoint every N steps."),
@@ -237,7 +237,7 @@ def train(
         from dvvln.train.evaluate import step_accuracy
 
         records = read_records(val, tasks=("cot", "act"), limit=val_accuracy)
-        backend = HFBackend.from_model(final.model, final.tokenizer, autocast=autocast == "bf16")
+        backend = HFBackend.from_model(final.model, final.tokenizer, autocast=config.autocast == "bf16")
         final.model.eval()
         report = step_accuracy(backend, records)
         typer.echo(json.dumps({k: v for k, v in report.items() if k != "examples"}))

@@ -22,6 +22,16 @@ through the tree mask (train.tree_attention); "dense", padded rows through a den
 (L, L) tree mask."""
 
 
+def autocast_for(device: str) -> str:
+    """bf16 autocast on a GPU and on CPUs with native bf16; plain fp32 elsewhere (bf16
+    emulated on an AVX2 CPU is several times slower than fp32)."""
+    if device.startswith("cuda"):
+        return "bf16"
+    from dvvln.llm.numerics import cpu_has_fast_bf16
+
+    return "bf16" if cpu_has_fast_bf16() else "none"
+
+
 @dataclass
 class TrainConfig:
     """Everything a run depends on; saved beside checkpoints so resume can check it."""
@@ -48,7 +58,8 @@ class TrainConfig:
     grad_accum: int = 1
     max_length: int = 1024
     max_grad_norm: float = 1.0
-    autocast: str = "bf16"
+    #: bf16, none, or auto (resolved here: bf16 on a GPU and on CPUs with native bf16)
+    autocast: str = "auto"
     seed: int = 0
     save_every: int = 200
     keep_checkpoints: int = 2
@@ -81,8 +92,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.method not in ("normbias", "lora", "full"):
             raise ValueError(f"unknown method {self.method!r}: expected normbias, lora or full")
-        if self.autocast not in ("bf16", "none"):
-            raise ValueError(f"unknown autocast {self.autocast!r}: expected bf16 or none")
+        if self.autocast not in ("auto", "bf16", "none"):
+            raise ValueError(f"unknown autocast {self.autocast!r}: expected auto, bf16 or none")
+        if self.autocast == "auto":
+            self.autocast = autocast_for(self.device)
         if self.steps is None and self.epochs is None:
             self.epochs = 1.0
         if self.steps is not None and self.steps <= 0:

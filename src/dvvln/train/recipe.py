@@ -22,7 +22,7 @@ from typing import Callable, Optional
 from dvvln.agent.prompts import PRETRAIN_TASKS
 from dvvln.train.budget import StepBudget
 from dvvln.train.checkpoint import write_text_atomic
-from dvvln.train.config import TrainConfig, command_line
+from dvvln.train.config import TrainConfig, autocast_for, command_line
 from dvvln.train.data import read_records
 from dvvln.train.trainer import TrainResult, train
 
@@ -75,16 +75,6 @@ def recipe_named(name: str) -> Recipe:
     if name not in RECIPES:
         raise ValueError(f"unknown recipe {name!r}: expected one of {', '.join(sorted(RECIPES))}")
     return RECIPES[name]
-
-
-def autocast_for(device: str) -> str:
-    """bf16 autocast on a GPU and on CPUs with native bf16; plain fp32 elsewhere (bf16
-    emulated on an AVX2 CPU is many times slower than fp32)."""
-    if device.startswith("cuda"):
-        return "bf16"
-    from dvvln.llm.numerics import cpu_has_fast_bf16
-
-    return "bf16" if cpu_has_fast_bf16() else "none"
 
 
 def stage_config(recipe: Recipe, stage: Stage, train_file: Path, out: Path, device: str, model: str,

@@ -8,11 +8,12 @@ This module is the recipe: ``prepare_model`` and the loop ``train`` over a typed
 ``TrainConfig`` (train.config). The loop: AdamW, linear warm-up then cosine decay
 (train.optim), gradient accumulation with the loss normalised by the number of target
 tokens in the whole accumulation window, loss on target tokens only (train.loss; or on
-shared-prefix rows, train.packing), bf16 autocast on CPU by default with fp32 master
-weights. Checkpoints (train.checkpoint) hold adapter + optimizer + scheduler + RNG +
-step and are written atomically; ``resume`` continues at the saved step with the same
-data order, giving the same final weights as an uninterrupted run. The adapters and
-what they record: train.adapter.
+shared-prefix rows, train.packing), bf16 autocast with fp32 master weights where the
+machine computes bf16 natively (``autocast="auto"``, the default), fp32 elsewhere.
+Checkpoints (train.checkpoint) hold adapter + optimizer + scheduler + RNG + step and
+are written atomically; ``resume`` continues at the saved step with the same data order,
+giving the same final weights as an uninterrupted run. The adapters and what they
+record: train.adapter.
 """
 
 from __future__ import annotations
