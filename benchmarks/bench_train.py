@@ -44,7 +44,7 @@ from dvvln.train.entities import SpacyEntityExtractor
 from dvvln.train.labels import LabelBuilder, LabelConfig
 from dvvln.train.loss import autocast_context, model_parts, target_loss_sum
 from dvvln.train.matching import LexicalMatcher
-from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
+from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS, autocast_for
 from dvvln.train.packing import collate_rows, mask_kind_for, pack_examples, packed_loss_sum
 
 
@@ -176,10 +176,8 @@ class PackedConfig(Config):
 
 
 def _autocast(args) -> bool:
-    """--autocast as a flag: auto is bf16 where the CPU has native bf16 (as dvvln train)."""
-    from dvvln.llm.numerics import cpu_has_fast_bf16
-
-    return cpu_has_fast_bf16() if args.autocast == "auto" else args.autocast == "on"
+    """--autocast as a flag; auto is dvvln train's own choice on this CPU."""
+    return autocast_for("cpu") == "bf16" if args.autocast == "auto" else args.autocast == "on"
 
 
 def packing_main(args, root: Path) -> int:
