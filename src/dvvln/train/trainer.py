@@ -31,6 +31,7 @@ from dvvln.llm import full, lora, normbias
 from dvvln.llm.adapters import read_adapter_config
 from dvvln.llm.loading import load_causal_lm
 from dvvln.train.adapter import adapter_meta, save_adapter
+from dvvln.train.allocator import keep_freed_pages
 from dvvln.train.budget import StepBudget, time_micro_batches
 from dvvln.train.checkpoint import (
     CONFIG_FILE,
@@ -176,6 +177,7 @@ def train(
         # On a shared CPU fewer threads than cores avoids OpenMP spin-waiting on
         # descheduled threads, which can slow a step down by an order of magnitude.
         torch.set_num_threads(config.threads)
+    log(f"allocator: {keep_freed_pages()}")
     _set_seed(config.seed)
     tasks = tasks_for(config.stage, config.tasks)
     if records is None:
