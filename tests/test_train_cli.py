@@ -89,3 +89,46 @@ def test_val_accuracy_refuses_labels_without_the_forward_field_before_training(a
     assert result.exit_code == 2, result.output
     assert "'forward' field" in result.output and "dvvln labels" in result.output
     assert not out.exists()  # refused before any training
+
+
+def _cot_records(path):
+    from dvvln.agent import prompts
+    from dvvln.train.labels import write_jsonl
+
+    options = prompts.letter_options(["stop", "go forward to a sofa", "turn left to a door"])
+    write_jsonl([dict(task="cot", episode_id=str(i), step=0,
+                      prompt=prompts.build_task_prompt("cot", f"Walk to the sofa {i}.", options, []),
+                      target=prompts.task_target("cot", "sofa", "B")) for i in range(6)], path)
+    return path
+
+
+def test_restart_finishes_a_memory_limited_run_in_one_command(tmp_path):
+    """`--restart`: each --max-resident-gb stop goes on in a fresh process (a real
+    re-exec of `python -m dvvln train ... --resume`), and the run ends with the weights
+    of an uninterrupted one."""
+    import subprocess
+    import sys
+
+    from safetensors.torch import load_file
+
+    labels = _cot_records(tmp_path / "cot.jsonl")
+    model = build_tiny_llama(tmp_path / "model", seed=1)
+    base = [sys.executable, "-m", "dvvln", "train", "--train", str(labels), "--model", str(model), "--steps", "3",
+            "--save-every", "1", "--batch-tokens", "256", "--threads", "1", "--no-progress"]
+    limited = subprocess.run(base + ["--out", str(tmp_path / "limited"), "--max-resident-gb", "0.001", "--restart"],
+                             capture_output=True, text=True, timeout=600)
+    assert limited.returncode == 0, limited.stderr
+    assert limited.stderr.count("going on in a fresh process") == 2  # after steps 1 and 2, never after the last
+    whole = subprocess.run(base + ["--out", str(tmp_path / "whole")], capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr
+    a = load_file(str(tmp_path / "limited" / "adapter" / "adapter.safetensors"))
+    b = load_file(str(tmp_path / "whole" / "adapter" / "adapter.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    meta = json.loads((tmp_path / "limited" / "adapter" / "adapter_config.json").read_text())
+    assert len(meta["commands"]) == 3 and all(c.endswith("--resume") for c in meta["commands"][1:])
+
+
+def test_restart_needs_a_memory_limit(app, tmp_path):
+    labels = _cot_records(tmp_path / "cot.jsonl")
+    result = CliRunner().invoke(app, ["train", "--train", str(labels), "--out", str(tmp_path / "r"), "--restart"])
+    assert result.exit_code == 2 and "--max-resident-gb" in result.output

@@ -1,5 +1,5 @@
 """Helpers every command module uses: clean errors (:func:`fail`), the data root,
-tables, comma-separated option values and the resume exit code. The shared evaluation
+tables, comma-separated option values, the resume exit code and the resumed re-exec. The shared evaluation
 options live in :mod:`dvvln.cli.options`.
 """
 
@@ -28,6 +28,21 @@ EXIT_RESUME = 75
 """The exit code of a run that stopped at a point it resumes from (EX_TEMPFAIL): `dvvln
 train` over --max-resident-gb (rerun with --resume), an evaluation at its token or cost
 budget (rerun with a higher one)."""
+
+
+def exec_resumed() -> NoReturn:
+    """Replace this process with a fresh one running the same command with ``--resume``
+    (``dvvln train --restart``): the new process starts at a fresh process's size, the
+    environment (``LD_PRELOAD`` and the like) carried over."""
+    import os
+    import sys
+
+    args = sys.argv[1:]
+    if "--resume" not in args:
+        args.append("--resume")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, "-m", "dvvln", *args])
 
 
 def fail(message: object) -> NoReturn:

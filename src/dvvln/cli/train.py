@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from dvvln.cli.common import EXIT_RESUME, DataOption, data_root_or_exit
+from dvvln.cli.common import EXIT_RESUME, DataOption, data_root_or_exit, exec_resumed
 from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
 
 
@@ -132,7 +132,11 @@ def train(
     max_resident_gb: Optional[float] = typer.Option(
         None, "--max-resident-gb",
         help="Stop at the first checkpoint after the process holds more than this many GB, exiting with code 75; "
-             "rerun with --resume to continue (a loop: docs/training.md)."),
+             "rerun with --resume to continue (a loop: docs/training.md), or give --restart."),
+    restart: bool = typer.Option(
+        False, "--restart/--no-restart",
+        help="With --max-resident-gb: instead of exiting with code 75, go on in a fresh process (this command "
+             "with --resume), as often as it takes to finish the run."),
     eval_every: int = typer.Option(200, "--eval-every", help="Validation loss every N steps."),
     val_limit: int = typer.Option(256, "--val-limit", help="Validation records used."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N training records (of the chosen tasks)."),
@@ -169,6 +173,10 @@ def train(
     from dvvln.train.config import TrainConfig, command_line
     from dvvln.train.trainer import train as run_train, train_both
 
+    if restart and (max_resident_gb is None or recipe is not None):
+        typer.echo("error: --restart goes on after a --max-resident-gb stop: give it with --max-resident-gb, "
+                   "without --recipe", err=True)
+        raise typer.Exit(2)
     if recipe is not None:
         from dvvln.train.recipe import recipe_named, run_recipe
 
@@ -226,6 +234,10 @@ def train(
         raise typer.Exit(2) from error
     final = results[-1]
     if final.stopped_for_memory:
+        if restart:
+            typer.echo(f"stopped for memory at step {final.steps} in {final.out}; going on in a fresh process",
+                       err=True)
+            exec_resumed()
         typer.echo(f"stopped for memory at step {final.steps} in {final.out}; rerun with --resume", err=True)
         raise typer.Exit(EXIT_RESUME)
     if val_accuracy > 0:
