@@ -1,5 +1,5 @@
 """train.allocator: jemalloc's page decay turned off at run time, MALLOC_CONF respected,
-glibc left alone; each case in a fresh process with the real allocator preloaded."""
+other allocators left alone; each case in a fresh process with the real allocator preloaded."""
 
 from __future__ import annotations
 
@@ -38,10 +38,10 @@ def _run(script: str, preload: bool, conf: str | None = None) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def test_glibc_is_left_alone():
+def test_without_jemalloc_nothing_is_set():
     seen = _run(READ, preload=False)
     assert seen["before"] == seen["after"] == [None] * 4
-    assert seen["said"].startswith("glibc malloc")
+    assert seen["said"].startswith("not jemalloc")
 
 
 @needs_jemalloc

@@ -1,6 +1,6 @@
 """Helpers every command module uses: clean errors (:func:`fail`), the data root,
-tables, comma-separated option values, the resume exit code and the resumed re-exec. The shared evaluation
-options live in :mod:`dvvln.cli.options`.
+tables, comma-separated option values, the resume exit code and the resumed re-exec.
+The shared evaluation options live in :mod:`dvvln.cli.options`.
 """
 
 from __future__ import annotations

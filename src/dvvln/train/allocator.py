@@ -25,7 +25,7 @@ def _mallctl() -> Optional[ctypes._CFuncPtr]:
     """jemalloc's ``mallctl`` when jemalloc is this process's allocator, else None."""
     try:
         function = ctypes.CDLL(None).mallctl
-    except AttributeError:
+    except (AttributeError, OSError, TypeError):  # no jemalloc, or no dlopen(NULL) on this OS
         return None
     function.argtypes = [ctypes.c_char_p, ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t),
                          ctypes.c_void_p, ctypes.c_size_t]
@@ -58,7 +58,7 @@ def keep_freed_pages() -> str:
     process's allocator now does, for the training log."""
     mallctl = _mallctl()
     if mallctl is None:
-        return "glibc malloc (for long runs preload jemalloc: docs/training.md, section 3)"
+        return "not jemalloc (for long runs preload it: docs/training.md, section 3)"
     conf = os.environ.get("MALLOC_CONF", "")
     if any(key in conf for key in DECAY_KEYS):
         return f"jemalloc, MALLOC_CONF={conf!r} as given"
