@@ -27,6 +27,12 @@ the forward rule's) per turn (any other move), a seeded draw of them, and thins 
 stops by the share of moves dropped: on R2R's labels forward moves outnumber turns about
 three to two, and after ``--cue-agrees-only`` six to one.
 
+``--steps-of MIX`` keeps only the steps that another mix holds (its records' episode,
+step and deviation), so a label file built another way (e.g. ``dvvln labels
+--option-order shuffled``) gives the twin of a mix drawn with a rule that needs
+straight-first lettering; with ``--whole-steps`` and the same seed the steps come in
+the same order.
+
 ``--whole-steps N`` instead draws N steps (episode, step, deviation) and keeps every
 record of each whose task ``--tasks`` names (cot, tfv and mev by default; add pred, vm
 and act for the pretraining stage): the mix shared-prefix packing (``dvvln train
@@ -43,6 +49,13 @@ import random
 
 from dvvln.train.data import step_key
 from dvvln.train.matching import cue_agrees, overlap_agrees
+
+
+def only_kept(by_step: dict, by_task: dict, *pools: list) -> tuple:
+    """``by_task`` and each pool of lines, restricted to the lines of the steps left in ``by_step``."""
+    kept = {line for lines in by_step.values() for line in lines}
+    return ({task: [line for line in lines if line in kept] for task, lines in by_task.items()},
+            *([line for line in pool if line in kept] for pool in pools))
 
 
 def record_key(record: dict) -> tuple:
@@ -89,6 +102,8 @@ def main() -> None:
                         help="keep only the moves the cue agent's rule takes (dvvln.train.matching.cue_agrees)")
     parser.add_argument("--forward-per-turn", type=float, default=None,
                         help="keep at most R forward moves per turn (seeded); stops thinned by the same share")
+    parser.add_argument("--steps-of", default=None, metavar="MIX",
+                        help="keep only the steps (episode, step, deviation) of the records of MIX")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     tasks = [task for task in args.tasks.split(",") if task]
@@ -102,6 +117,8 @@ def main() -> None:
         parser.error("--overlap-agrees-only and --cue-agrees-only: choose one rule")
     if args.forward_per_turn is not None and args.forward_per_turn < 0:
         parser.error("--forward-per-turn must be >= 0")
+    if args.steps_of is not None and (args.overlap_agrees_only or args.cue_agrees_only or args.forward_per_turn is not None):
+        parser.error("--steps-of takes its steps from the mix it names: drop the rules that choose steps")
     agrees = overlap_agrees if args.overlap_agrees_only else cue_agrees if args.cue_agrees_only else None
     excluded = set()
     for path in args.exclude:
@@ -146,17 +163,20 @@ def main() -> None:
         thinned = set(random.Random(f"{args.seed}:stops").sample(ordered, len(ordered) - round(kept_share * len(ordered))))
         for key in disagree | thinned:
             by_step.pop(key, None)
-        kept = {line for lines in by_step.values() for line in lines}
-        by_task = {task: [line for line in lines if line in kept] for task, lines in by_task.items()}
-        first_step_cot = [line for line in first_step_cot if line in kept]
-        later_cot = [line for line in later_cot if line in kept]
+        by_task, first_step_cot, later_cot = only_kept(by_step, by_task, first_step_cot, later_cot)
+    if args.steps_of is not None:
+        with open(args.steps_of) as handle:
+            wanted = {step_key(json.loads(line)) for line in handle}
+        missing = wanted - set(by_step)
+        if missing:
+            raise SystemExit(f"{args.steps_of}: {len(missing)} of its {len(wanted)} steps have no record in {args.train}, "
+                             f"e.g. {sorted(missing, key=repr)[0]}")
+        by_step = {key: lines for key, lines in by_step.items() if key in wanted}
+        by_task, first_step_cot, later_cot = only_kept(by_step, by_task, first_step_cot, later_cot)
     if args.forward_per_turn is not None:
         for key in balance_moves(by_step, kinds, args.forward_per_turn, args.seed):
             by_step.pop(key)
-        kept = {line for lines in by_step.values() for line in lines}
-        by_task = {task: [line for line in lines if line in kept] for task, lines in by_task.items()}
-        first_step_cot = [line for line in first_step_cot if line in kept]
-        later_cot = [line for line in later_cot if line in kept]
+        by_task, first_step_cot, later_cot = only_kept(by_step, by_task, first_step_cot, later_cot)
     rng = random.Random(args.seed)
     mix: list[str] = []
     if args.whole_steps is not None:

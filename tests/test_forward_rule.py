@@ -115,7 +115,7 @@ def test_every_agent_takes_the_rules_letter_on_real_data(real_data):
                   some_avoided=True)
 
 
-@pytest.mark.parametrize("order", ["left-to-right", "straight-first"])
+@pytest.mark.parametrize("order", ["left-to-right", "straight-first", "shuffled"])
 def test_label_records_and_the_step_accuracy_baseline_take_the_rules_letter(line_world, order):
     graphs = GraphStore(connectivity_dir(line_world))
     observer = ObservationBuilder(NavGPTCaptions(line_world), order=order)

@@ -5,7 +5,7 @@ import pytest
 
 from dvvln.env.captions import MISSING_CAPTION, NavCoTCaptions, NavGPTCaptions, sector_index
 from dvvln.env.graph import GraphStore
-from dvvln.env.observations import ObservationBuilder, direction_phrase, option_index, option_letter
+from dvvln.env.observations import ObservationBuilder, direction_phrase, forward_letter, option_index, option_letter
 
 D = math.radians
 
@@ -101,6 +101,29 @@ def test_straight_first_letters_the_move_closest_to_the_heading_b(line_world):
     assert sorted(o.action_text for o in straight.options) == sorted(o.action_text for o in left_to_right.options)
     with pytest.raises(ValueError, match="unknown option order 'nearest'"):
         ObservationBuilder(NavGPTCaptions(line_world), order="nearest")
+
+
+def test_shuffled_letters_are_a_permutation_fixed_by_the_state(line_world):
+    _navgpt(line_world, "scanA", {"B": [f"sector {i} view." for i in range(8)]})
+    graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")
+    straight = ObservationBuilder(NavGPTCaptions(line_world), order="straight-first")
+    shuffled = ObservationBuilder(NavGPTCaptions(line_world), order="shuffled")
+    again = ObservationBuilder(NavGPTCaptions(line_world), order="shuffled")
+    lettering, forward_is_b = set(), 0
+    headings = [k * 2 * math.pi / 48 for k in range(48)]
+    for heading in headings:
+        obs = shuffled.observe(graph, "B", heading=heading)
+        assert obs.order == "shuffled" and obs.options[0].text == "A. stop"
+        # the same state letters the same way in another builder (no global random state)
+        assert [o.text for o in obs.options] == [o.text for o in again.observe(graph, "B", heading=heading).options]
+        reference = straight.observe(graph, "B", heading=heading)
+        assert sorted(o.action_text for o in obs.options) == sorted(o.action_text for o in reference.options)
+        assert [o.letter for o in obs.options] == ["A", "B", "C", "D"]
+        lettering.add(tuple(o.viewpoint for o in obs.options))
+        forward_is_b += forward_letter(obs) == "B"
+    # headings change the permutation, and B is not the forward move's letter by rule
+    assert len(lettering) >= 4
+    assert 4 <= forward_is_b <= 32
 
 
 def test_missing_captions_are_counted(line_world):

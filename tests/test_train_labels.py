@@ -602,3 +602,22 @@ def test_cue_rule_on_label_records_and_the_mix_of_the_moves_it_takes(tmp_path):
                            "--whole-steps", "10", "--cue-agrees-only", "--overlap-agrees-only"],
                           capture_output=True, text=True)
     assert both.returncode != 0 and "choose one rule" in both.stderr
+
+    # the twin of the cue mix from labels lettered otherwise: the same steps, in the same order
+    twin_labels, twin = tmp_path / "shuffled.jsonl", tmp_path / "twin"
+    write_jsonl([dict(r, option_order="shuffled", prompt=r["prompt"] + " ") for r in records], twin_labels)
+    subprocess.run([sys.executable, str(script), "--train", str(twin_labels), "--val", str(twin_labels),
+                    "--out", str(twin), "--whole-steps", "1000", "--tasks", "cot", "--seed", "3",
+                    "--steps-of", f"{out}_train_mix.jsonl"], check=True, capture_output=True)
+    source = [json.loads(line) for line in balanced[0].splitlines()]
+    twins = [json.loads(line) for line in open(f"{twin}_train_mix.jsonl")]
+    assert [(r["episode_id"], r["step"]) for r in twins] == [(r["episode_id"], r["step"]) for r in source]
+    assert {r["option_order"] for r in twins} == {"shuffled"}
+    write_jsonl(records[:30], twin_labels)  # ten episodes only: the others' steps are missing
+    short = subprocess.run([sys.executable, str(script), "--train", str(twin_labels), "--val", str(twin_labels),
+                            "--out", str(twin), "--whole-steps", "1000", "--steps-of", f"{out}_train_mix.jsonl"],
+                           capture_output=True, text=True)
+    assert short.returncode != 0 and "steps have no record in" in short.stderr
+    rules = subprocess.run([sys.executable, str(script), "--train", str(labels), "--val", str(labels), "--out", str(twin),
+                            "--steps-of", f"{out}_train_mix.jsonl", "--cue-agrees-only"], capture_output=True, text=True)
+    assert rules.returncode != 0 and "--steps-of takes its steps" in rules.stderr

@@ -97,7 +97,7 @@ SHARED_OPTIONS: tuple[SharedOption, ...] = (
     _shared("greedy_candidate", bool, "--greedy-candidate/--sampled-candidates",
             "Make the first of the K candidates the temperature-0 decode (K - 1 sampled); the paper samples all K."),
     _shared("option_order", Optional[str], "--option-order",
-            "How moves are lettered: left-to-right or straight-first (default: the order the adapter was trained "
+            "How moves are lettered: left-to-right, straight-first or shuffled (default: the order the adapter was trained "
             "on, recorded in its config; left-to-right without one).", metavar=choices(OPTION_ORDERS)),
     _shared("tfv", str, "--tfv", "TFV's verifier: model (the LLM) or oracle:Q, a controlled verifier right with "
             "probability Q against the teacher action (runs are labelled as such).", metavar="[model|oracle:Q]"),

@@ -29,7 +29,7 @@ def labels(
     annotations: Optional[Path] = typer.Option(None, "--annotations", help="Annotation file overriding the split file."),
     captions: str = typer.Option("navgpt-summarized", "--captions", help="Caption layout: navgpt-summarized (short prompts), navgpt, navcot."),
     caption_words: int = typer.Option(DEFAULT_CAPTION_WORDS, "--caption-words", help="Cut option captions to N words (0 = whole); use the same value at evaluation."),
-    option_order: str = typer.Option(DEFAULT_OPTION_ORDER, "--option-order", help="How moves are lettered: left-to-right (as the agent faces) or straight-first (B is the move closest to straight ahead); the trained adapter records it and evaluation follows."),
+    option_order: str = typer.Option(DEFAULT_OPTION_ORDER, "--option-order", help="How moves are lettered: left-to-right (as the agent faces), straight-first (B is the move closest to straight ahead) or shuffled (a permutation fixed by the state); the trained adapter records it and evaluation follows."),
     extractor: str = typer.Option("spacy", "--extractor", help="Instruction entity extractor: spacy (noun chunks) or llm (prompted model)."),
     llm_model: str = typer.Option("embedded", "--llm-model", help="Model for --extractor llm (directory, GGUF file or 'embedded')."),
     matcher: str = typer.Option("minilm", "--matcher", help="Entity-to-view matcher: minilm (sentence embeddings), lexical (word overlap) or clip (images)."),

@@ -8,7 +8,9 @@ forward rule and the builder that counts missing captions live here.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import random
 import string
 from collections import Counter
 from dataclasses import dataclass
@@ -61,15 +63,24 @@ def option_index(letter: str) -> int:
     raise ValueError(f"{letter!r} is not an option letter (A-Z, then AA, AB, ...)")
 
 
-OPTION_ORDERS = ("left-to-right", "straight-first")
+OPTION_ORDERS = ("left-to-right", "straight-first", "shuffled")
 """How moves are lettered after ``A. stop``. left-to-right: as the agent faces, from
 its left round to its right. straight-first: by how far a move turns from straight
 ahead, so ``B`` is the move closest to the current heading (the paper's example puts
-``B. go forward`` first). The two carry the same information; they differ in where a
-model finds the forward prior (R2R's expert takes the smallest-turn move at 56% of
-steps), so an adapter records the order it was trained on."""
+``B. go forward`` first). shuffled: a permutation fixed by the state (scan, viewpoint,
+heading; :func:`shuffle_key`), so no letter carries a prior and a model must read the
+options' direction phrases to find a move. The orders carry the same information; they
+differ in where a model finds the forward prior (R2R's expert takes the smallest-turn
+move at 56% of steps), so an adapter records the order it was trained on."""
 
 DEFAULT_OPTION_ORDER = "left-to-right"
+
+
+def shuffle_key(scan: str, viewpoint: str, heading: float) -> int:
+    """The seed of the shuffled lettering at a state: a hash of the scan, the viewpoint and
+    the heading (rounded to 1e-4 rad), the same in every process, run and label file."""
+    text = f"{scan}|{viewpoint}|{round(heading, 4):.4f}"
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big")
 
 
 def check_option_order(order: str) -> str:
@@ -205,6 +216,9 @@ class ObservationBuilder:
             # ties broken by id for determinism
             if self.order == "straight-first":
                 moves.sort(key=lambda m: (round(abs(m[0]), 9), round(m[0], 9), m[1]))
+            elif self.order == "shuffled":
+                moves.sort(key=lambda m: m[1])
+                random.Random(shuffle_key(graph.scan, viewpoint, heading)).shuffle(moves)
             else:  # left to right as the agent faces
                 moves.sort(key=lambda m: (round(m[0], 9), m[1]))
             for k, (relative, neighbour, absolute, elevation) in enumerate(moves, start=1):
