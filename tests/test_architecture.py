@@ -55,6 +55,19 @@ def test_no_import_from_a_layer_above():
     assert not bad, "imports from a layer above:\n" + "\n".join(bad)
 
 
+def test_the_two_bottom_packages_share_only_the_seeds():
+    """llm stays independent of the navigation world: of env it imports env.seeds only,
+    and env imports nothing of llm."""
+    bad = []
+    for module, path in _modules().items():
+        package = module.split(".")[1] if "." in module else ""
+        for target, _, _ in _imports(path, module):
+            if (package == "llm" and target.startswith("dvvln.env") and target != "dvvln.env.seeds") or \
+                    (package == "env" and target.startswith("dvvln.llm")):
+                bad.append(f"{module} imports {target}")
+    assert not bad, "env and llm coupled:\n" + "\n".join(bad)
+
+
 def test_no_private_name_imported_across_modules():
     bad = []
     modules = _modules()

@@ -126,6 +126,23 @@ def test_shuffled_letters_are_a_permutation_fixed_by_the_state(line_world):
     assert 4 <= forward_is_b <= 32
 
 
+def test_every_named_draw_keeps_the_seed_its_measured_runs_used():
+    """env.seeds is the one place a text becomes a seed; each caller's text, byte order
+    and width are pinned here, since a change would silently re-draw what the docs measured."""
+    from dvvln.env.agents import episode_seed
+    from dvvln.env.observations import shuffle_key
+    from dvvln.env.seeds import derive_seed, digest_seed
+    from dvvln.llm.base import prompt_seed
+
+    assert derive_seed(0, "tfv", 1) == 6126885097751144888 and derive_seed(7, "mev") == 4968661204368155978
+    assert shuffle_key("V2XKFyX4ASd", "4914bb5db5db465dbba150bcb124bcf9", -2.35619) == 12320356058686810992
+    assert shuffle_key("s", "v", 0.0) == 17545193973536599133 == shuffle_key("s", "v", 0.00004)  # heading to 1e-4
+    assert episode_seed(3, "4920_0") == 7769454054107569774 and digest_seed("x:1") == 7947864415225804811
+    assert prompt_seed(5, "Navigate é", 2) == 7944846542883439865
+    assert derive_seed(3, "4920_0") == episode_seed(3, "4920_0") & ((1 << 63) - 1)  # the same text, 63 bits
+    assert max(derive_seed(s, "x") for s in range(200)) < 1 << 63 <= max(digest_seed(str(s)) for s in range(200))
+
+
 def test_missing_captions_are_counted(line_world):
     _navgpt(line_world, "scanA", {"B": [f"s{i}" for i in range(8)]})
     graph = GraphStore(line_world / "matterport" / "connectivity").get("scanA")

@@ -27,7 +27,8 @@ from __future__ import annotations
 
 from typing import Optional
 
-from dvvln.agent.verification import Candidate, DecisionContext, MaskedEntityVerifier, VerifierStats, derive_seed
+from dvvln.agent.verification import Candidate, DecisionContext, MaskedEntityVerifier, VerifierStats
+from dvvln.env.seeds import derive_seed
 
 MODEL = "model"
 ORACLE = "oracle"

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 from typing import Protocol, Sequence
 
-from dvvln.agent.verification import (Candidate, DecisionContext, MaskedEntityVerifier, TrueFalseVerifier,
-                                     derive_seed)
+from dvvln.agent.verification import Candidate, DecisionContext, MaskedEntityVerifier, TrueFalseVerifier
+from dvvln.env.seeds import derive_seed
 from dvvln.llm.base import LLMBackend
 
 SELECTOR_NAMES = ("greedy", "vote", "tfv", "mev", "dual", "dual-ev", "dual-adaptive")

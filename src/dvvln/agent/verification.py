@@ -8,7 +8,6 @@ mode replaces the P samples by P times the model's probability from one scored p
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Protocol, Sequence
@@ -23,14 +22,9 @@ from dvvln.agent.prompts import (
     tfv_prompt_from_navigation,
 )
 from dvvln.env.observations import Observation
+from dvvln.env.seeds import derive_seed
 from dvvln.llm.base import LLMBackend
 from dvvln.llm.choices import score_choices
-
-
-def derive_seed(seed: int, *parts: object) -> int:
-    """A 63-bit seed for one named draw of a run (its seed and the draw's parts)."""
-    digest = hashlib.sha256(":".join(str(p) for p in (seed, *parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
 
 
 @dataclass

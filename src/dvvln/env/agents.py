@@ -14,7 +14,6 @@ exercise the observation and environment code.
 
 from __future__ import annotations
 
-import hashlib
 from typing import Callable, Optional, Protocol, Sequence
 
 import numpy as np
@@ -23,6 +22,7 @@ from dvvln.env.cues import instruction_cues, next_cue, turn_word
 from dvvln.env.datasets import Episode
 from dvvln.env.nav_env import EpisodeState, NavEnv
 from dvvln.env.observations import Observation, forward_letter
+from dvvln.env.seeds import digest_seed
 
 
 class NavAgent(Protocol):
@@ -43,8 +43,7 @@ class NavAgent(Protocol):
 
 def episode_seed(seed: int, episode_id: str) -> int:
     """A per-episode seed, so results do not depend on batch composition or order."""
-    digest = hashlib.sha256(f"{seed}:{episode_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "little")
+    return digest_seed(f"{seed}:{episode_id}")
 
 
 class ShortestPathAgent:

@@ -8,7 +8,6 @@ forward rule and the builder that counts missing captions live here.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import random
 import string
@@ -18,6 +17,7 @@ from typing import Collection, Optional, Sequence
 
 from dvvln.env.captions import MISSING_CAPTION, CaptionSource, shorten_caption
 from dvvln.env.graph import NavGraph, wrap_angle
+from dvvln.env.seeds import digest_seed
 
 # Direction thresholds (radians). A move whose elevation exceeds ELEVATION_THRESHOLD in
 # magnitude is "go up"/"go down" (stairs: real stair edges sit at 25-40 degrees, flat
@@ -79,8 +79,7 @@ DEFAULT_OPTION_ORDER = "left-to-right"
 def shuffle_key(scan: str, viewpoint: str, heading: float) -> int:
     """The seed of the shuffled lettering at a state: a hash of the scan, the viewpoint and
     the heading (rounded to 1e-4 rad), the same in every process, run and label file."""
-    text = f"{scan}|{viewpoint}|{round(heading, 4):.4f}"
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big")
+    return digest_seed(f"{scan}|{viewpoint}|{heading:.4f}", byteorder="big")
 
 
 def check_option_order(order: str) -> str:

@@ -21,7 +21,6 @@ inside Ray workers, which only see the installed package.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import random
 import re
@@ -32,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
 from dvvln.agent.prompts import MEV_ACTION_PREFIX, prompt_observation_options
+from dvvln.env.seeds import digest_seed
 from dvvln.llm.base import LLMBackend, TokenUsage
 
 __all__ = [
@@ -207,10 +207,6 @@ _ACTION_TAKEN = re.compile(re.escape(MEV_ACTION_PREFIX) + r"(.*)")
 _WORD = re.compile(r"[a-z]+")
 
 
-def _digest(text: str) -> int:
-    return int.from_bytes(hashlib.sha256(text.encode("utf-8")).digest()[:8], "little")
-
-
 def prompt_letters(prompt: str) -> list[str]:
     """Option letters of the last observation in a prompt (the query, not the example)."""
     return [option.split(".", 1)[0] for option in prompt_observation_options(prompt)]
@@ -235,7 +231,7 @@ class DigestAnswers(_Wrapper):
         return self.inner.score(prompts, continuations)
 
     def _answer(self, prompt: str, text: str) -> str:
-        value = _digest(text)
+        value = digest_seed(text)
         cue = prompt.rstrip()
         if cue.endswith("Answer:"):
             self.counts["digest_tfv"] += 1
@@ -280,7 +276,7 @@ class FaultPlan:
         if self.crash_after_calls is not None and shard in self.crash_shards and attempt in self.crash_attempts:
             layer = CrashingBackend(layer, self.crash_after_calls)
         if self.rate > 0:
-            seed = int.from_bytes(hashlib.sha256(f"{self.seed}:{shard}:{attempt}".encode()).digest()[:8], "little")
+            seed = digest_seed(f"{self.seed}:{shard}:{attempt}")
             layer = FlakyBackend(layer, self.rate, seed, self.when)
             layer = RetryingBackend(layer, self.attempts)
         return layer

@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence, runtime_checkable
 
+from dvvln.env.seeds import digest_seed
+
 
 @dataclass
 class TokenUsage:
@@ -77,10 +79,7 @@ class GenerationRequest:
 
 def prompt_seed(seed: int, prompt: str, index: int = 0) -> int:
     """A 63-bit seed for one prompt (and sample index) of a call, independent of the batch."""
-    import hashlib
-
-    digest = hashlib.sha256(f"{seed}\x00{index}\x00{prompt}".encode("utf-8")).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+    return digest_seed(f"{seed}\x00{index}\x00{prompt}", bits=63)
 
 
 @runtime_checkable
