@@ -56,6 +56,13 @@ def test_labels_then_train(app, caption_world, tmp_path):  # noqa: F811
     assert not (limited / "adapter").exists()
     finished = runner.invoke(app, args + ["--resume"])
     assert finished.exit_code == 0 and (limited / "adapter" / "adapter.safetensors").is_file()
+    # --decision-weight reaches the trainer's config (packed, on CoT and TFV records)
+    weighted = tmp_path / "weighted"
+    result = runner.invoke(app, ["train", "--train", str(labels), "--model", str(model), "--out", str(weighted),
+                                 "--tasks", "cot,tfv", "--packing", "--steps", "1", "--decision-weight", "3",
+                                 "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((weighted / "train_config.json").read_text())["decision_weight"] == 3.0
 
 
 def test_bad_records_and_options_give_clear_errors(app, tmp_path):

@@ -295,3 +295,57 @@ def test_packed_rows_give_the_unpacked_loss_on_the_embedded_model():
     assert float(packed[0]) == pytest.approx(float(unpacked[0]), rel=1e-5)
     assert float(tree[0]) == pytest.approx(float(unpacked[0]), rel=1e-5)
     assert float(tree_bf16[0]) == pytest.approx(float(unpacked_bf16[0]), rel=1e-2)
+
+
+def test_decision_weight_weights_the_two_letters_alike_packed_or_not(tiny_llama):
+    from dvvln.llm.loading import load_causal_lm
+    from dvvln.train.config import TrainConfig
+    from dvvln.train.data import decision_weights
+
+    model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
+    records = step_records(0, []) + step_records(1, ["go forward to <a hallway with a sofa>"])
+    plain, _ = tokenize_records(records, tokenizer, max_length=2048)
+    weighted, _ = tokenize_records(records, tokenizer, max_length=2048, decision_weight=4.0)
+    assert [e.input_ids for e in weighted] == [e.input_ids for e in plain]
+    for record, example in zip(records, weighted):
+        if record["task"] != "cot":
+            assert example.weights is None
+            continue
+        # exactly the letters after 'View match:' and 'Action:' (here "B" and "B"); the EOS counts once
+        assert len(example.weights) == example.target_len and example.weights[-1] == 1.0
+        marked = [tokenizer.decode([t]).strip()
+                  for t, w in zip(example.input_ids[example.prompt_len:], example.weights) if w == 4.0]
+        assert marked == ["B", "B"] and example.weights.count(1.0) == example.target_len - 2
+    # the weighted loss is the plain one plus (4 - 1) times the letters' own loss
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+    batch = collate(plain, pad)
+    assert "weights" not in batch  # weight 1: the loss is summed exactly as before
+    with torch.no_grad():
+        logits = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).logits[:, :-1]
+        per_token = torch.nn.functional.cross_entropy(logits.transpose(1, 2), batch["labels"][:, 1:],
+                                                      reduction="none", ignore_index=-100)
+        letters = collate(weighted, pad)["weights"][:, 1:] == 4.0
+        expected = float(per_token.sum() + 3.0 * per_token[letters].sum())
+    decoder, head = model_parts(model)
+    unpacked = _loss_and_grads(model, lambda: target_loss_sum(model, collate(weighted, pad)))
+    assert int(letters.sum()) == 4 and unpacked[1] == sum(e.target_len for e in plain)
+    assert unpacked[0] == pytest.approx(expected, rel=1e-5)
+    assert unpacked[0] > _loss_and_grads(model, lambda: target_loss_sum(model, batch))[0]
+    # packed, in both attentions and in the step layout: the same weighted loss and gradients
+    for row_tokens in (4096, 0):
+        rows = pack_examples(records, weighted, row_tokens=row_tokens)
+        assert any(r.weights for r in rows) and not all(r.weights for r in rows)  # the MEV rows stay unweighted
+        for attention in ("dense", "tree"):
+            packed = _loss_and_grads(model, lambda: packed_loss_sum(
+                model, collate_rows(rows, pad, attention, mask_kind_for(model)), decoder, head, autocast_context("none")))
+            assert packed[1] == unpacked[1] and packed[0] == pytest.approx(unpacked[0], rel=1e-5), attention
+            for name, grad in unpacked[2].items():
+                assert torch.allclose(packed[2][name], grad, rtol=1e-4, atol=1e-6), (attention, name)
+    # a CoT target without the two letters is an error, not an unweighted record
+    with pytest.raises(ValueError, match="View match"):
+        decision_weights(" Prediction: sofa.", [(0, 11), (11, 17)], 4.0)
+    # the weight keys a resumed run only when it is not 1; it must be positive
+    assert "decision_weight" not in TrainConfig(train="t", out="o").resume_key()
+    assert TrainConfig(train="t", out="o", decision_weight=4.0).resume_key()["decision_weight"] == 4.0
+    with pytest.raises(ValueError, match="decision_weight"):
+        TrainConfig(train="t", out="o", decision_weight=0.0)

@@ -72,6 +72,13 @@ _TRUE = re.compile(r"^\W*(true|yes|correct)\b", re.I)
 _FALSE = re.compile(r"^\W*(false|no|incorrect|wrong)\b", re.I)
 
 
+def letter_spans(text: str) -> list[tuple[int, int]]:
+    """Character spans of the letters that decide a chain of thought: the first after
+    'View match:' and the first after 'Action:' (what :func:`parse_cot` reads)."""
+    found = (pattern.search(text) for pattern in (_VIEW, _ACTION))
+    return [match.span(1) for match in found if match is not None]
+
+
 def parse_true_false(text: str) -> Optional[bool]:
     """True/False verifier answer; None when it is neither (counted, scored as not True)."""
     if _TRUE.match(text):

@@ -157,6 +157,9 @@ def train(
                                           help="With --packing: tree (the rows end to end, no padding, each row's "
                                                "root causal and the rest through the tree mask) or dense (padded "
                                                "rows, a dense tree mask)."),
+    decision_weight: float = typer.Option(1.0, "--decision-weight",
+                                          help="The loss of a CoT target's deciding letters (after 'View match:' "
+                                               "and 'Action:') counts this many times; 1: every target token alike."),
     recipe: Optional[str] = typer.Option(
         None, "--recipe", help="A named recipe (r2r-full: the one-call GPU run, docs/training.md) that fixes the method, "
         "stages, learning rates, batching and packing and plans its steps to --budget-seconds; of the options above "
@@ -223,7 +226,7 @@ def train(
             val_limit=val_limit,
             limit=limit, lora_r=lora_r, lora_alpha=lora_alpha, device=device, threads=threads,
             max_resident_gb=max_resident_gb, packing=packing, packing_row_tokens=packing_row_tokens,
-            packing_attention=packing_attention,
+            packing_attention=packing_attention, decision_weight=decision_weight,
             command=command_line(),
         )
         results = train_both(config, progress=progress, log=typer.echo) if stage == "both" else [

@@ -87,6 +87,9 @@ class TrainConfig:
     #: with packing: how the rows attend, one of PACKED_ATTENTION; the same loss up to
     #: float rounding
     packing_attention: str = PACKED_ATTENTION[0]
+    #: the loss of a CoT target's deciding letters ('View match: X', 'Action: X') counts
+    #: this many times (train.data.decision_weights); 1: every target token alike
+    decision_weight: float = 1.0
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -111,6 +114,8 @@ class TrainConfig:
         if self.packing_attention not in PACKED_ATTENTION:
             raise ValueError(f"unknown packing_attention {self.packing_attention!r}: expected one of "
                              f"{', '.join(PACKED_ATTENTION)}")
+        if self.decision_weight <= 0:
+            raise ValueError(f"decision_weight must be positive, got {self.decision_weight}")
         if self.max_resident_gb is not None and self.max_resident_gb <= 0:
             raise ValueError(f"max_resident_gb must be positive, got {self.max_resident_gb}")
         self.tasks = tuple(self.tasks)
@@ -129,6 +134,8 @@ class TrainConfig:
             key["packing_row_tokens"] = self.packing_row_tokens
         if self.packing and self.packing_attention != "dense":  # dense is what a key without it meant
             key["packing_attention"] = self.packing_attention
+        if self.decision_weight != 1.0:  # 1 is what a key without it meant
+            key["decision_weight"] = self.decision_weight
         return key
 
 

@@ -19,6 +19,7 @@ from typing import Iterable, Optional, Sequence
 
 import torch
 
+from dvvln.agent.parser import letter_spans
 from dvvln.agent.prompts import FINETUNE_TASKS, PRETRAIN_TASKS, TASKS, VERIFIER_TASKS
 from dvvln.env.datasets import open_text
 from dvvln.env.errors import DataFormatError
@@ -123,6 +124,8 @@ class Example:
     input_ids: list[int]
     prompt_len: int
     task: str
+    #: per target token, the weight of its loss; None: every target token counts once
+    weights: Optional[list[float]] = None
 
     def __len__(self) -> int:
         return len(self.input_ids)
@@ -138,19 +141,28 @@ def tokenize_records(
     max_length: int = 1024,
     add_eos: bool = True,
     source: str = "records",
+    decision_weight: float = 1.0,
 ) -> tuple[list[Example], int]:
     """Token ids per record; prompts longer than the budget are cut from the left
-    (the instruction and the cue stay at the right end). Returns (examples, truncated)."""
+    (the instruction and the cue stay at the right end). Returns (examples, truncated).
+    ``decision_weight`` != 1: the loss of a CoT target's deciding letters (after
+    'View match:' and 'Action:') counts that many times (``decision_weights``)."""
     if not records:
         return [], 0
     prompt_ids = tokenizer([r["prompt"] for r in records], add_special_tokens=True)["input_ids"]
-    target_ids = tokenizer([r["target"] for r in records], add_special_tokens=False)["input_ids"]
+    targets = tokenizer([r["target"] for r in records], add_special_tokens=False,
+                        return_offsets_mapping=decision_weight != 1.0)
+    target_ids = targets["input_ids"]
     eos = tokenizer.eos_token_id
     if add_eos and eos is None:
         raise ValueError("tokenizer has no EOS token; pass add_eos=False")
     examples = []
     truncated = 0
-    for record, prompt, target in zip(records, prompt_ids, target_ids):
+    for index, (record, prompt, target) in enumerate(zip(records, prompt_ids, target_ids)):
+        weights = None
+        if decision_weight != 1.0 and record["task"] == "cot":
+            weights = decision_weights(record["target"], targets["offset_mapping"][index], decision_weight)
+            weights += [1.0] if add_eos else []
         target = list(target) + ([eos] if add_eos else [])
         if len(target) >= max_length:
             raise DataFormatError(
@@ -161,8 +173,18 @@ def tokenize_records(
         if len(prompt) > room:
             prompt = prompt[-room:]
             truncated += 1
-        examples.append(Example(list(prompt) + target, len(prompt), record["task"]))
+        examples.append(Example(list(prompt) + target, len(prompt), record["task"], weights))
     return examples, truncated
+
+
+def decision_weights(target: str, offsets: Sequence[tuple[int, int]], weight: float) -> list[float]:
+    """Per token of a CoT target: ``weight`` for a token that overlaps one of its deciding
+    letters (agent.parser.letter_spans), 1 for the others."""
+    spans = letter_spans(target)
+    if len(spans) != 2:
+        raise ValueError(f"CoT target {target!r} has no 'View match: X' and 'Action: X' letters to weight")
+    return [weight if any(first < stop and begin < last for begin, stop in spans) else 1.0
+            for first, last in offsets]
 
 
 def plan_batches(
@@ -222,9 +244,16 @@ def collate(examples: Sequence[Example], pad_id: int) -> dict[str, torch.Tensor]
     ids = torch.full((len(examples), longest), pad_id, dtype=torch.long)
     mask = torch.zeros((len(examples), longest), dtype=torch.long)
     labels = torch.full((len(examples), longest), IGNORE_INDEX, dtype=torch.long)
+    weighted = any(e.weights is not None for e in examples)
+    weights = torch.ones((len(examples), longest)) if weighted else None
     for row, example in enumerate(examples):
         length = len(example)
         ids[row, :length] = torch.tensor(example.input_ids, dtype=torch.long)
         mask[row, :length] = 1
         labels[row, example.prompt_len : length] = torch.tensor(example.input_ids[example.prompt_len :], dtype=torch.long)
-    return {"input_ids": ids, "attention_mask": mask, "labels": labels}
+        if weights is not None and example.weights is not None:
+            weights[row, example.prompt_len : length] = torch.tensor(example.weights)
+    batch = {"input_ids": ids, "attention_mask": mask, "labels": labels}
+    if weights is not None:  # only then: an unweighted loss is summed as before, to the bit
+        batch["weights"] = weights
+    return batch

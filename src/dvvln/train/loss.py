@@ -32,7 +32,8 @@ def autocast_context(kind: str, device: str = "cpu"):
 
 
 def target_loss_sum(model, batch: dict[str, torch.Tensor], autocast: str = "none", device: str = "cpu") -> tuple[torch.Tensor, int]:
-    """Summed cross-entropy over target tokens and their count.
+    """Summed cross-entropy over target tokens (each times its weight, where the batch
+    has weights) and their count.
 
     The LM head is applied only where a target token is predicted: with ~10% of
     positions supervised, this skips most of the vocabulary projection.
@@ -49,6 +50,9 @@ def target_loss_sum(model, batch: dict[str, torch.Tensor], autocast: str = "none
             logits = head(hidden[:, :-1][selected])
         else:
             logits = model(input_ids=input_ids, attention_mask=attention_mask).logits[:, :-1][selected]
+    if "weights" in batch:  # train.data.decision_weights
+        weights = batch["weights"].to(device)[:, 1:][selected]
+        return (F.cross_entropy(logits.float(), labels[selected], reduction="none") * weights).sum(), count
     loss = F.cross_entropy(logits.float(), labels[selected], reduction="sum")
     return loss, count
 

@@ -58,6 +58,8 @@ class PackedRow:
     #: for each supervised token: the row position whose hidden state predicts it, and its id
     sources: list[int] = field(default_factory=list)
     targets: list[int] = field(default_factory=list)
+    #: per supervised token, its loss weight (train.data.decision_weights); empty: all 1
+    weights: list[float] = field(default_factory=list)
     #: indices of the examples packed here
     members: list[int] = field(default_factory=list)
 
@@ -114,6 +116,7 @@ def add_node(row: PackedRow, paths: Paths, group: Sequence[int], depth: int, end
 def add_targets(row: PackedRow, examples: Sequence[Example], paths: Paths) -> PackedRow:
     """Each member's target tokens, each gathered from the row index of the position
     before it on that member's own path."""
+    weighted = any(examples[m].weights is not None for m in row.members)
     for m in row.members:
         example, path = examples[m], paths[m]
 
@@ -126,6 +129,8 @@ def add_targets(row: PackedRow, examples: Sequence[Example], paths: Paths) -> Pa
         for t in range(max(example.prompt_len, 1), len(example)):
             row.sources.append(at(t - 1))
             row.targets.append(example.input_ids[t])
+            if weighted:
+                row.weights.append(example.weights[t - example.prompt_len] if example.weights is not None else 1.0)
     return row
 
 
@@ -245,7 +250,15 @@ def collate_packed(rows: Sequence[PackedRow], pad_id: int, mask_kind: str = "boo
     sources = torch.tensor([s for r in rows for s in r.sources], dtype=torch.long)
     targets = torch.tensor([t for r in rows for t in r.targets], dtype=torch.long)
     return {"input_ids": ids, "position_ids": positions, "attention_mask": mask,
-            "row_index": row_index, "sources": sources, "targets": targets}
+            "row_index": row_index, "sources": sources, "targets": targets, **row_weights(rows)}
+
+
+def row_weights(rows: Sequence[PackedRow]) -> dict[str, torch.Tensor]:
+    """{"weights": per supervised token} when a row is weighted, else nothing (an
+    unweighted loss is summed as before, to the bit)."""
+    if not any(r.weights for r in rows):
+        return {}
+    return {"weights": torch.tensor([w for r in rows for w in (r.weights or [1.0] * len(r.targets))])}
 
 
 def collate_forest(rows: Sequence[PackedRow]) -> dict:
@@ -264,7 +277,8 @@ def collate_forest(rows: Sequence[PackedRow]) -> dict:
             "position_ids": torch.tensor([positions], dtype=torch.long),
             "tree_layout": TreeLayout(layout),
             "row_index": torch.zeros(len(sources), dtype=torch.long),
-            "sources": torch.tensor(sources, dtype=torch.long), "targets": torch.tensor(targets, dtype=torch.long)}
+            "sources": torch.tensor(sources, dtype=torch.long), "targets": torch.tensor(targets, dtype=torch.long),
+            **row_weights(rows)}
 
 
 def collate_rows(rows: Sequence[PackedRow], pad_id: int, attention: str, mask_kind: str = "bool") -> dict:
@@ -285,7 +299,8 @@ def mask_kind_for(model) -> str:
 
 def packed_loss_sum(model, batch: dict[str, torch.Tensor], decoder, head, autocast_context,
                     device: str = "cpu") -> tuple[torch.Tensor, int]:
-    """Summed cross-entropy over the packed rows' target tokens, and their count."""
+    """Summed cross-entropy over the packed rows' target tokens (each times its weight,
+    where the rows have weights), and their count."""
     ids = batch["input_ids"].to(device)
     positions = batch["position_ids"].to(device)
     rows, sources, targets = (batch[k].to(device) for k in ("row_index", "sources", "targets"))
@@ -301,4 +316,7 @@ def packed_loss_sum(model, batch: dict[str, torch.Tensor], decoder, head, autoca
             logits = head(hidden[rows, sources])
         else:
             logits = model(input_ids=ids, position_ids=positions, **inputs).logits[rows, sources]
+    if "weights" in batch:
+        losses = F.cross_entropy(logits.float(), targets, reduction="none")
+        return (losses * batch["weights"].to(device)).sum(), int(targets.numel())
     return F.cross_entropy(logits.float(), targets, reduction="sum"), int(targets.numel())

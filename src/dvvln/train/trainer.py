@@ -191,7 +191,8 @@ def train(
     model, tokenizer, trainable = prepare_model(config)
     log(f"trainable parameters: {trainable:,} ({config.method})")
     pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
-    examples, truncated = tokenize_records(records, tokenizer, config.max_length, source=config.train)
+    examples, truncated = tokenize_records(records, tokenizer, config.max_length, source=config.train,
+                                           decision_weight=config.decision_weight)
     if truncated:
         log(f"warning: {truncated} prompts were cut from the left to fit max_length={config.max_length}")
     val_examples: list[Example] = []
