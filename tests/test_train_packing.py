@@ -300,6 +300,7 @@ def test_packed_rows_give_the_unpacked_loss_on_the_embedded_model():
 def test_decision_weight_weights_the_two_letters_alike_packed_or_not(tiny_llama):
     from dvvln.llm.loading import load_causal_lm
     from dvvln.train.config import TrainConfig
+    from dvvln.env.errors import DataFormatError
     from dvvln.train.data import decision_weights
 
     model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
@@ -341,9 +342,12 @@ def test_decision_weight_weights_the_two_letters_alike_packed_or_not(tiny_llama)
             assert packed[1] == unpacked[1] and packed[0] == pytest.approx(unpacked[0], rel=1e-5), attention
             for name, grad in unpacked[2].items():
                 assert torch.allclose(packed[2][name], grad, rtol=1e-4, atol=1e-6), (attention, name)
-    # a CoT target without the two letters is an error, not an unweighted record
+    # a CoT target without the two letters is an error naming the record, not an unweighted record
     with pytest.raises(ValueError, match="View match"):
         decision_weights(" Prediction: sofa.", [(0, 11), (11, 17)], 4.0)
+    bad = dict(records[0], target=" Prediction: sofa. Action: B.", _line=7)
+    with pytest.raises(DataFormatError, match="labels.jsonl.*line 7.*target"):
+        tokenize_records([bad], tokenizer, max_length=2048, source="labels.jsonl", decision_weight=4.0)
     # the weight keys a resumed run only when it is not 1; it must be positive
     assert "decision_weight" not in TrainConfig(train="t", out="o").resume_key()
     assert TrainConfig(train="t", out="o", decision_weight=4.0).resume_key()["decision_weight"] == 4.0

@@ -161,7 +161,11 @@ def tokenize_records(
     for index, (record, prompt, target) in enumerate(zip(records, prompt_ids, target_ids)):
         weights = None
         if decision_weight != 1.0 and record["task"] == "cot":
-            weights = decision_weights(record["target"], targets["offset_mapping"][index], decision_weight)
+            try:
+                weights = decision_weights(record["target"], targets["offset_mapping"][index], decision_weight)
+            except ValueError as error:
+                raise DataFormatError(str(error), file=source, record=f"line {record.get('_line', '?')}",
+                                      field="target") from None
             weights += [1.0] if add_eos else []
         target = list(target) + ([eos] if add_eos else [])
         if len(target) >= max_length:
