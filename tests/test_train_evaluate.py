@@ -270,3 +270,38 @@ def test_caption_signal_counts_what_the_prompt_text_says_about_the_expert_move()
         module.signal(broken)
     with pytest.raises(ValueError, match="no on-path cot records"):
         module.signal(records[3:])
+
+
+def test_loss_parts_split_the_summed_loss_into_landmark_letters_and_the_rest(tiny_llama):
+    import importlib.util
+
+    import torch
+
+    from dvvln.agent import prompts
+    from dvvln.llm.loading import load_causal_lm
+    from dvvln.train.data import collate, tokenize_records
+    from dvvln.train.loss import target_loss_sum
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "loss_parts.py"
+    spec = importlib.util.spec_from_file_location("loss_parts", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    options = ["A. stop", "B. go forward to <a hallway>", "C. turn left to <a kitchen>"]
+    nav = prompts.build_task_prompt("cot", "Turn left into the kitchen.", options, [])
+    records = [{"task": "cot", "episode_id": "1", "step": 0, "prompt": nav, "target": prompts.cot_target("kitchen", "C")},
+               {"task": "tfv", "episode_id": "1", "step": 0, "target": prompts.tfv_target(True),
+                "prompt": prompts.build_tfv_prompt("Turn left into the kitchen.", options, [],
+                                                   prompts.cot_target("kitchen", "C").strip())}]
+    model, tokenizer = load_causal_lm(tiny_llama, dtype="fp32")
+    report = module.loss_parts(model, tokenizer, records, "none")
+    parts = report["parts"]
+    assert set(parts) == {"letters", "landmark", "fixed words, EOS", "tfv answer"}
+    assert parts["letters"]["tokens"] == 2 and parts["tfv answer"]["tokens"] == 1
+    assert parts["landmark"]["tokens"] == len(tokenizer(" kitchen", add_special_tokens=False)["input_ids"])
+    assert sum(p["share_of_loss"] for p in parts.values()) == pytest.approx(1.0)
+    # the parts add up to the training loss of the same records
+    examples, _ = tokenize_records(records, tokenizer)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+    with torch.no_grad():
+        loss, count = target_loss_sum(model, collate(examples, pad))
+    assert report["tokens"] == count and report["mean_loss"] == pytest.approx(float(loss) / count, rel=1e-4)

@@ -72,6 +72,16 @@ _TRUE = re.compile(r"^\W*(true|yes|correct)\b", re.I)
 _FALSE = re.compile(r"^\W*(false|no|incorrect|wrong)\b", re.I)
 
 
+def prediction_span(text: str) -> Optional[tuple[int, int]]:
+    """Character span of the landmark after 'Prediction:' (what :func:`parse_cot` reads),
+    or None."""
+    match = _PREDICTION.search(text)
+    if match is None:
+        return None
+    start, end = match.span(1)
+    return start, start + len(match.group(1).rstrip(". "))  # as parse_cot, without the closing period
+
+
 def letter_spans(text: str) -> list[tuple[int, int]]:
     """Character spans of the letters that decide a chain of thought: the first after
     'View match:' and the first after 'Action:' (what :func:`parse_cot` reads)."""
