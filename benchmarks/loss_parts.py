@@ -15,9 +15,8 @@ import json
 import torch
 import torch.nn.functional as F
 
-from dvvln.agent.parser import letter_spans, prediction_span
 from dvvln.llm.loading import load_causal_lm
-from dvvln.train.data import draw_steps, read_records, step_key
+from dvvln.train.data import cot_token_parts, draw_steps, read_records, step_key
 from dvvln.train.loss import autocast_context
 
 
@@ -25,17 +24,8 @@ def token_parts(record: dict, offsets) -> list[str]:
     """The part of each target token (the EOS, appended after ``offsets``, included)."""
     if record["task"] != "cot":
         return [f"{record['task']} answer"] * len(offsets) + ["fixed words, EOS"]
-    landmark = prediction_span(record["target"])
-    letters = letter_spans(record["target"])
-
-    def part(first: int, last: int) -> str:
-        if any(first < stop and begin < last for begin, stop in letters):
-            return "letters"
-        if landmark is not None and first < landmark[1] and landmark[0] < last:
-            return "landmark"
-        return "fixed words, EOS"
-
-    return [part(first, last) for first, last in offsets] + ["fixed words, EOS"]
+    parts = cot_token_parts(record["target"], offsets)
+    return [part if part != "fixed words" else "fixed words, EOS" for part in parts] + ["fixed words, EOS"]
 
 
 @torch.no_grad()

@@ -21,11 +21,11 @@ from dvvln.agent.entities import EntityExtractor, LexicalEntityExtractor
 from dvvln.agent.parser import FALLBACK_RULE, parse_cot
 from dvvln.agent.prompts import build_navigation_prompt
 from dvvln.agent.selectors import Selector
-from dvvln.env.seeds import derive_seed
 from dvvln.agent.verification import Candidate, DecisionContext
 from dvvln.env.datasets import Episode
 from dvvln.env.nav_env import NavEnv
 from dvvln.env.observations import Observation, forward_letter
+from dvvln.env.seeds import derive_seed
 from dvvln.env.teacher import Teacher
 from dvvln.llm.base import LLMBackend
 

@@ -19,7 +19,7 @@ from typing import Iterable, Optional, Sequence
 
 import torch
 
-from dvvln.agent.parser import letter_spans
+from dvvln.agent.parser import letter_spans, prediction_span
 from dvvln.agent.prompts import FINETUNE_TASKS, PRETRAIN_TASKS, TASKS, VERIFIER_TASKS
 from dvvln.env.datasets import open_text
 from dvvln.env.errors import DataFormatError
@@ -181,14 +181,28 @@ def tokenize_records(
     return examples, truncated
 
 
+def cot_token_parts(target: str, offsets: Sequence[tuple[int, int]]) -> list[str]:
+    """Per token of a CoT target (its character ``offsets``): "letters" where it overlaps
+    a deciding letter (agent.parser.letter_spans), "landmark" where it overlaps the
+    Prediction (agent.parser.prediction_span), else "fixed words"."""
+    letters, landmark = letter_spans(target), prediction_span(target)
+
+    def part(first: int, last: int) -> str:
+        if any(first < stop and begin < last for begin, stop in letters):
+            return "letters"
+        if landmark is not None and first < landmark[1] and landmark[0] < last:
+            return "landmark"
+        return "fixed words"
+
+    return [part(first, last) for first, last in offsets]
+
+
 def decision_weights(target: str, offsets: Sequence[tuple[int, int]], weight: float) -> list[float]:
-    """Per token of a CoT target: ``weight`` for a token that overlaps one of its deciding
-    letters (agent.parser.letter_spans), 1 for the others."""
-    spans = letter_spans(target)
-    if len(spans) != 2:
+    """Per token of a CoT target: ``weight`` for its deciding letters (cot_token_parts),
+    1 for the others."""
+    if len(letter_spans(target)) != 2:
         raise ValueError(f"CoT target {target!r} has no 'View match: X' and 'Action: X' letters to weight")
-    return [weight if any(first < stop and begin < last for begin, stop in spans) else 1.0
-            for first, last in offsets]
+    return [weight if part == "letters" else 1.0 for part in cot_token_parts(target, offsets)]
 
 
 def plan_batches(

@@ -31,6 +31,14 @@ def autocast_context(kind: str, device: str = "cpu"):
     return contextlib.nullcontext()
 
 
+def summed_cross_entropy(logits: torch.Tensor, targets: torch.Tensor, weights=None) -> torch.Tensor:
+    """Cross-entropy summed over the target tokens, each times its weight when ``weights``
+    is given (train.data.decision_weights); without weights, summed exactly as always."""
+    if weights is None:
+        return F.cross_entropy(logits.float(), targets, reduction="sum")
+    return (F.cross_entropy(logits.float(), targets, reduction="none") * weights).sum()
+
+
 def target_loss_sum(model, batch: dict[str, torch.Tensor], autocast: str = "none", device: str = "cpu") -> tuple[torch.Tensor, int]:
     """Summed cross-entropy over target tokens (each times its weight, where the batch
     has weights) and their count.
@@ -50,11 +58,8 @@ def target_loss_sum(model, batch: dict[str, torch.Tensor], autocast: str = "none
             logits = head(hidden[:, :-1][selected])
         else:
             logits = model(input_ids=input_ids, attention_mask=attention_mask).logits[:, :-1][selected]
-    if "weights" in batch:  # train.data.decision_weights
-        weights = batch["weights"].to(device)[:, 1:][selected]
-        return (F.cross_entropy(logits.float(), labels[selected], reduction="none") * weights).sum(), count
-    loss = F.cross_entropy(logits.float(), labels[selected], reduction="sum")
-    return loss, count
+    weights = batch["weights"].to(device)[:, 1:][selected] if "weights" in batch else None
+    return summed_cross_entropy(logits, labels[selected], weights), count
 
 
 @torch.no_grad()

@@ -37,10 +37,10 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 
 from dvvln.train.config import PACKED_ATTENTION, PACKING_ROW_TOKENS
 from dvvln.train.data import Example
+from dvvln.train.loss import summed_cross_entropy
 from dvvln.train.tree_attention import TreeLayout, row_blocks, use_tree_attention
 
 MIN_SHARED = 32
@@ -316,7 +316,5 @@ def packed_loss_sum(model, batch: dict[str, torch.Tensor], decoder, head, autoca
             logits = head(hidden[rows, sources])
         else:
             logits = model(input_ids=ids, position_ids=positions, **inputs).logits[rows, sources]
-    if "weights" in batch:
-        losses = F.cross_entropy(logits.float(), targets, reduction="none")
-        return (losses * batch["weights"].to(device)).sum(), int(targets.numel())
-    return F.cross_entropy(logits.float(), targets, reduction="sum"), int(targets.numel())
+    weights = batch["weights"].to(device) if "weights" in batch else None
+    return summed_cross_entropy(logits, targets, weights), int(targets.numel())
