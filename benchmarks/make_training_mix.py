@@ -47,7 +47,7 @@ import argparse
 import json
 import random
 
-from dvvln.train.data import step_key
+from dvvln.train.data import read_records, step_key
 from dvvln.train.matching import cue_agrees, overlap_agrees
 
 
@@ -165,8 +165,7 @@ def main() -> None:
             by_step.pop(key, None)
         by_task, first_step_cot, later_cot = only_kept(by_step, by_task, first_step_cot, later_cot)
     if args.steps_of is not None:
-        with open(args.steps_of) as handle:
-            wanted = {step_key(json.loads(line)) for line in handle}
+        wanted = {step_key(record) for record in read_records(args.steps_of)}  # clear errors, xz too
         missing = wanted - set(by_step)
         if missing:
             raise SystemExit(f"{args.steps_of}: {len(missing)} of its {len(wanted)} steps have no record in {args.train}, "
