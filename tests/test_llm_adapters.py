@@ -158,3 +158,69 @@ def test_merged_export_of_lora(tmp_path, tiny_dir):
     plain, tok = load_causal_lm(merged)
     assert torch.allclose(logits_of(plain, tok), expected, atol=1e-5)
     assert not any("lora" in name for name, _ in plain.named_parameters())
+
+
+def test_average_adapters_is_the_weighted_mean_and_keeps_what_agrees(tmp_path, tiny_dir):
+    from safetensors.torch import load_file
+
+    from dvvln.llm.averaging import average_adapters
+
+    sources = []
+    for seed in (3, 4):
+        model, _ = load_causal_lm(tiny_dir)
+        randomize_normbias(model, seed=seed)
+        sources.append(normbias.save(model, tmp_path / f"s{seed}", base_model=str(tiny_dir),
+                                     extra={"option_order": "straight-first", "seed": seed, "step": 10 * seed}))
+    out = average_adapters(sources, tmp_path / "soup", weights=[1, 3])
+    a, b, mean = (load_file(str(p / "adapter.safetensors")) for p in (*sources, out))
+    assert set(mean) == set(a)
+    for name in a:
+        assert torch.allclose(mean[name], 0.25 * a[name] + 0.75 * b[name], atol=1e-7)
+    config = read_adapter_config(out)
+    assert config["method"] == "normbias" and config["option_order"] == "straight-first"
+    assert "seed" not in config and "step" not in config  # they differ: kept per source
+    assert [(s["adapter"], s["weight"], s["seed"]) for s in config["averaged_from"]] == [
+        (str(sources[0]), 0.25, 3), (str(sources[1]), 0.75, 4)]
+    # it loads like any adapter, and its outputs are neither source's
+    soup, tokenizer = load_causal_lm(None, adapter=out)
+    logits = logits_of(soup, tokenizer)
+    for source in sources:
+        assert not torch.allclose(logits, logits_of(*load_causal_lm(None, adapter=source)), atol=1e-4)
+    # equal weights by default; averaging an adapter with itself gives it back
+    same = average_adapters([sources[0], sources[0]], tmp_path / "same")
+    assert torch.equal(load_file(str(same / "adapter.safetensors"))["model.norm.weight"], a["model.norm.weight"])
+
+
+def test_average_adapters_refuses_what_cannot_be_averaged(tmp_path, tiny_dir):
+    from peft import LoraConfig, get_peft_model
+
+    from dvvln.llm.averaging import average_adapters
+
+    model, _ = load_causal_lm(tiny_dir)
+    randomize_normbias(model, seed=5)
+    left = normbias.save(model, tmp_path / "left", base_model=str(tiny_dir), extra={"option_order": "left-to-right"})
+    shuffled = normbias.save(model, tmp_path / "shuf", base_model=str(tiny_dir), extra={"option_order": "shuffled"})
+    with pytest.raises(ModelLoadError, match=r"shuf.*'option_order'"):
+        average_adapters([left, shuffled], tmp_path / "out")
+    with pytest.raises(ValueError, match="2 weights for 3"):
+        average_adapters([left, left, left], tmp_path / "out", weights=[1, 2])
+    with pytest.raises(ValueError, match="positive"):
+        average_adapters([left, left], tmp_path / "out", weights=[1, -1])
+    with pytest.raises(ValueError, match="at least two"):
+        average_adapters([left], tmp_path / "out")
+    # another layout: one tensor fewer
+    from safetensors.torch import load_file, save_file
+
+    fewer = tmp_path / "fewer"
+    fewer.mkdir()
+    (fewer / "adapter_config.json").write_text((left / "adapter_config.json").read_text())
+    tensors = load_file(str(left / "adapter.safetensors"))
+    tensors.pop("model.norm.weight")
+    save_file(tensors, str(fewer / "adapter.safetensors"))
+    with pytest.raises(ModelLoadError, match=r"fewer.*model\.norm\.weight.*missing"):
+        average_adapters([left, fewer], tmp_path / "out")
+    lora_model = get_peft_model(load_causal_lm(tiny_dir)[0], LoraConfig(r=2, target_modules=["q_proj"]))
+    lora_dir = lora.save(lora_model, tmp_path / "lora", base_model=str(tiny_dir))
+    with pytest.raises(ModelLoadError, match="LoRA"):
+        average_adapters([lora_dir, lora_dir], tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -35,7 +35,7 @@ def run(app, *args):
 
 def test_help_texts(app):
     for command in (["model", "--help"], ["model", "info", "--help"], ["model", "generate", "--help"],
-                    ["model", "score", "--help"], ["model", "build-cache", "--help"], ["caption", "--help"]):
+                    ["model", "score", "--help"], ["model", "build-cache", "--help"], ["model", "average", "--help"], ["caption", "--help"]):
         result = run(app, *command)
         assert result.exit_code == 0, result.output
         assert "Usage" in result.output
@@ -99,3 +99,22 @@ def test_caption_command(tmp_path, app):
     assert len(json.loads((out / "scanZ" / "vpQ" / "scanZ_vpQ.json").read_text())) == 36
     missing = run(app, "caption", "--images", str(tmp_path / "none"), "--model", str(blip), "--out", str(out))
     assert missing.exit_code == 2 and "does not exist" in missing.output
+
+
+def test_model_average(app, tiny_dir, tmp_path):
+    from dvvln.llm.tiny import randomize_normbias
+
+    sources = []
+    for seed in (0, 1):
+        model, _ = load_causal_lm(tiny_dir)
+        randomize_normbias(model, seed=seed)
+        sources.append(str(normbias.save(model, tmp_path / f"a{seed}", base_model=str(tiny_dir))))
+    result = run(app, "model", "average", "--adapter", sources[0], "--adapter", sources[1],
+                 "--weight", "2", "--weight", "2", "--out", str(tmp_path / "soup"))
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "soup" / "adapter_config.json").read_text())
+    assert [s["weight"] for s in config["averaged_from"]] == [0.5, 0.5]
+    bad = run(app, "model", "average", "--adapter", sources[0], "--out", str(tmp_path / "one"))
+    assert bad.exit_code != 0 and "at least two" in bad.output
+    bad = run(app, "model", "average", "--adapter", sources[0], "--adapter", "none", "--out", str(tmp_path / "x"))
+    assert bad.exit_code != 0 and "none" in bad.output

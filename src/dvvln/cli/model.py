@@ -192,6 +192,29 @@ def merge(
     typer.echo(str(path))
 
 
+def average(
+    adapter: list[str] = typer.Option(..., "--adapter", help="Adapter to average (shipped name or directory); "
+                                      "repeat, at least twice."),
+    out: Path = typer.Option(..., "--out", help="Output adapter directory (written atomically)."),
+    weight: list[float] = typer.Option([], "--weight", help="Weight of each --adapter, in order (default: "
+                                       "equal); scaled to sum to 1."),
+) -> None:
+    """Average adapters of one base model and method (normbias or full) tensor by
+    tensor: a model soup of runs, or the mean of one run's checkpoints."""
+    from dvvln.eval.backends import resolve_adapter
+    from dvvln.llm.averaging import average_adapters
+    from dvvln.llm.hub import ModelLoadError
+
+    try:
+        resolved = [resolve_adapter(a) for a in adapter]
+        if None in resolved:
+            raise ValueError("--adapter none names no adapter: average adapter directories or shipped names")
+        path = average_adapters(resolved, out, weight or None)
+    except (ModelLoadError, FileNotFoundError, ValueError, OSError) as error:
+        _fail(error)
+    typer.echo(str(path))
+
+
 def caption(
     images: Path = typer.Option(..., "--images", help="Folder of view images named <scan>_<vp>_<ix>.jpg|png (36 per viewpoint)."),
     model: Path = typer.Option(..., "--model", help="Local BLIP captioning model directory (safetensors)."),
@@ -229,5 +252,6 @@ def register(app: typer.Typer) -> None:
     model_app.command("score")(score)
     model_app.command("build-cache")(build_cache)
     model_app.command("merge")(merge)
+    model_app.command("average")(average)
     app.add_typer(model_app, name="model")
     app.command("caption")(caption)
