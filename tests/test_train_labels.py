@@ -147,6 +147,7 @@ def test_straight_first_labels_letter_the_expert_move_by_turn_size(tmp_path, spa
     assert (plain["gt_letter"], straight["gt_letter"]) == ("C", "B")
     assert straight["target"].endswith("Action: B.") and straight["directions"] == ["stop", "go forward", "turn left"]
     assert (plain["option_order"], straight["option_order"]) == ("left-to-right", "straight-first")
+    assert (straight["captions"], straight["caption_words"]) == ("navgpt-summarized", 0)  # whole captions
 
 
 def test_gt_letter_is_the_env_option_of_the_next_viewpoint(caption_world):

@@ -89,6 +89,7 @@ def test_only_normbias_parameters_change(tiny_model, train_file, tmp_path):
     assert meta["in_context_example"] is False  # evaluation builds its prompts the same way
     assert "tfv_prompt" not in meta  # no TFV records, nothing to record
     assert meta["option_order"] == "left-to-right"  # records from before the field: the old lettering
+    assert "captions" not in meta and "caption_words" not in meta  # likewise: nothing to check against
 
 
 def test_evaluation_prompts_follow_the_adapter():
@@ -440,3 +441,31 @@ def test_autocast_auto_picks_bf16_only_where_it_is_fast(monkeypatch, tmp_path):
         assert TrainConfig(**base, autocast="bf16").autocast == "bf16"
     with pytest.raises(ValueError, match="expected auto, bf16 or none"):
         TrainConfig(**base, autocast="fp16")
+
+
+def test_the_adapter_records_its_captions_and_evaluation_warns_on_others(tiny_model, train_file, tmp_path):
+    import warnings
+    from types import SimpleNamespace
+
+    from dvvln.eval.setup import EvalSettings, make_navigator
+
+    records = [dict(json.loads(line), captions="navgpt-summarized", caption_words=6)
+               for line in Path(train_file).read_text().splitlines()]
+    six = tmp_path / "six.jsonl"
+    write_jsonl(records, six)
+    result = train(_config(tiny_model, six, tmp_path / "run", steps=1), progress=False, log=lambda _: None)
+    meta = json.loads((result.adapter / "adapter_config.json").read_text())
+    assert (meta["captions"], meta["caption_words"]) == ("navgpt-summarized", 6)
+    backend = SimpleNamespace(adapter=str(result.adapter), adapter_config=meta)
+    with pytest.warns(UserWarning, match=r"cut to 6 words, but this run shows navgpt-summarized captions cut to "
+                                         r"12 words: pass --captions navgpt-summarized --caption-words 6"):
+        make_navigator(backend, EvalSettings(selector="greedy"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_navigator(backend, EvalSettings(selector="greedy", caption_words=6))
+        make_navigator(SimpleNamespace(adapter="bare", adapter_config=None), EvalSettings(selector="greedy"))
+    # a mix of caption forms records none
+    mixed = tmp_path / "mixed.jsonl"
+    write_jsonl(records[:-1] + [dict(records[-1], caption_words=12)], mixed)
+    result = train(_config(tiny_model, mixed, tmp_path / "mixed-run", steps=1), progress=False, log=lambda _: None)
+    assert "captions" not in json.loads((result.adapter / "adapter_config.json").read_text())

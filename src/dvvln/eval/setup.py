@@ -14,7 +14,7 @@ from dvvln.agent.prompts import TFV_PROMPT_STYLE
 from dvvln.agent.selectors import CANDIDATE_TEMPERATURE, CONTROLLABLE, make_selector
 from dvvln.agent.verification import SALIENCE_RULES, MaskedEntityVerifier, TrueFalseVerifier
 from dvvln.env import data_root as layout
-from dvvln.env.captions import DEFAULT_CAPTION_WORDS, caption_source, check_caption_layout
+from dvvln.env.captions import CAPTION_ALIASES, DEFAULT_CAPTION_WORDS, caption_source, check_caption_layout
 from dvvln.env.checks import check_episodes
 from dvvln.env.datasets import LOADERS, Episode, annotation_file, load_episodes
 from dvvln.env.graph import GraphStore
@@ -187,6 +187,20 @@ def option_order_for(backend: LLMBackend, settings: EvalSettings) -> Optional[st
     return option_order_of(getattr(backend, "adapter_config", None))
 
 
+def warn_caption_mismatch(adapter: object, adapter_config: Optional[dict], settings: EvalSettings) -> None:
+    """Warn when the adapter records the captions its training prompts showed (layout and
+    word cut, ``dvvln labels``) and this run's prompts would show others."""
+    if not adapter_config or "captions" not in adapter_config or "caption_words" not in adapter_config:
+        return
+    trained = (CAPTION_ALIASES.get(adapter_config["captions"], adapter_config["captions"]),
+               int(adapter_config["caption_words"] or 0))
+    used = (CAPTION_ALIASES.get(settings.captions, settings.captions), int(settings.caption_words or 0))
+    if trained != used:
+        warnings.warn(f"adapter {adapter} was trained on {trained[0]} captions cut to {trained[1] or 'whole'} words, "
+                      f"but this run shows {used[0]} captions cut to {used[1] or 'whole'} words: pass "
+                      f"--captions {trained[0]} --caption-words {trained[1]} to build its prompts", stacklevel=2)
+
+
 def check_backend_supports(backend: LLMBackend, settings: EvalSettings) -> None:
     """Fail before any episode when the selector's expected scores need what the
     backend cannot give (e.g. dual-ev over a chat server); a ValueError naming both."""
@@ -214,6 +228,7 @@ def make_navigator(backend: LLMBackend, settings: EvalSettings, extractor: Optio
         warnings.warn(f"adapter {getattr(backend, 'adapter', '?')} learned the {style!r} TFV prompt, not the current "
                       f"{TFV_PROMPT_STYLE!r} one: its True/False judgements will be off; retrain it on labels "
                       "written by this version (`dvvln labels ... --verifier`)", stacklevel=2)
+    warn_caption_mismatch(getattr(backend, "adapter", "?"), getattr(backend, "adapter_config", None), settings)
     config = NavigatorConfig(top_p=settings.top_p, max_new_tokens=settings.max_new_tokens,
                              in_context_example=prompt_example_for(backend, settings), seed=settings.seed,
                              greedy_candidate=settings.greedy_candidate,

@@ -32,6 +32,11 @@ def adapter_meta(records: Sequence[dict], source: str) -> dict:
         meta["tfv_prompt"] = tfv_prompt_style(tfv_prompts[0])
     # ... and how its options were lettered
     meta["option_order"] = records_option_order(records, source)
+    # ... and which captions its options showed, when every record says the same
+    # (records from before the fields, or a mix of caption forms, record nothing)
+    captions = {(r.get("captions"), r.get("caption_words")) for r in records}
+    if len(captions) == 1 and None not in next(iter(captions)):
+        meta["captions"], meta["caption_words"] = next(iter(captions))
     return meta
 
 

@@ -256,6 +256,9 @@ class LabelBuilder:
             # the instruction-free forward rule's letter here: the step-accuracy baseline
             "forward": forward_letter(step.observation),
             "option_order": step.observation.order,
+            # the prompts' captions, which evaluation must build alike (train.adapter)
+            "captions": self.observations.captions.name,
+            "caption_words": self.observations.max_caption_words or 0,
             **({"off_path": True, "deviation": step.deviation} if step.deviation is not None else {}),
         }
 
