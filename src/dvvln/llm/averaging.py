@@ -12,7 +12,7 @@ and the mean of products is not the product of means, so LoRA adapters are refus
 The sources must agree on everything that shapes what the model is given or how it is
 loaded (:data:`MUST_AGREE`): base model, method, the bias layout, and the prompt
 settings that evaluation reads from the adapter (option lettering, in-context example,
-TFV prompt). The averaged adapter keeps every field on which all sources agree, and
+TFV prompt, captions). The averaged adapter keeps every field on which all sources agree, and
 lists each source (path, weight, and its seed, step and command where recorded) under
 ``averaged_from``.
 """
@@ -31,7 +31,7 @@ from dvvln.llm.hub import ModelLoadError, read_adapter_tensors, write_tensor_ada
 
 TENSOR_METHODS = {"normbias": normbias.WEIGHTS, "full": full.WEIGHTS}
 MUST_AGREE = ("method", "base_model", "attention_bias", "mlp_bias", "option_order", "in_context_example",
-              "tfv_prompt")
+              "tfv_prompt", "captions", "caption_words")
 SOURCE_FIELDS = ("seed", "step", "command")
 
 
@@ -75,8 +75,8 @@ def average_adapters(adapters: Sequence[str | Path], out: str | Path,
     shares = check_weights(weights, len(paths))
     configs = _configs(paths)
     weights_file = TENSOR_METHODS[configs[0]["method"]]
-    first_path, total = read_adapter_tensors(paths[0], weights_file)
-    sums = {name: tensor.to(torch.float64) * shares[0] for name, tensor in total.items()}
+    first_path, first_tensors = read_adapter_tensors(paths[0], weights_file)
+    sums = {name: tensor.to(torch.float64) * shares[0] for name, tensor in first_tensors.items()}
     for path, share in zip(paths[1:], shares[1:]):
         file, tensors = read_adapter_tensors(path, weights_file)
         missing, extra = sorted(set(sums) - set(tensors)), sorted(set(tensors) - set(sums))
