@@ -178,7 +178,7 @@ def test_average_adapters_is_the_weighted_mean_and_keeps_what_agrees(tmp_path, t
         assert torch.allclose(mean[name], 0.25 * a[name] + 0.75 * b[name], atol=1e-7)
     config = read_adapter_config(out)
     assert config["method"] == "normbias" and config["option_order"] == "straight-first"
-    assert "seed" not in config and "step" not in config  # they differ: kept per source
+    assert "seed" not in config and "step" not in config  # one run's fields: kept per source
     assert [(s["adapter"], s["weight"], s["seed"]) for s in config["averaged_from"]] == [
         (str(sources[0]), 0.25, 3), (str(sources[1]), 0.75, 4)]
     # it loads like any adapter, and its outputs are neither source's
@@ -188,6 +188,7 @@ def test_average_adapters_is_the_weighted_mean_and_keeps_what_agrees(tmp_path, t
         assert not torch.allclose(logits, logits_of(*load_causal_lm(None, adapter=source)), atol=1e-4)
     # equal weights by default; averaging an adapter with itself gives it back
     same = average_adapters([sources[0], sources[0]], tmp_path / "same")
+    assert "seed" not in read_adapter_config(same)  # even where the sources agree
     assert torch.equal(load_file(str(same / "adapter.safetensors"))["model.norm.weight"], a["model.norm.weight"])
 
 

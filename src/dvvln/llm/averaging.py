@@ -12,9 +12,9 @@ and the mean of products is not the product of means, so LoRA adapters are refus
 The sources must agree on everything that shapes what the model is given or how it is
 loaded (:data:`MUST_AGREE`): base model, method, the bias layout, and the prompt
 settings that evaluation reads from the adapter (option lettering, in-context example,
-TFV prompt, captions). The averaged adapter keeps every field on which all sources agree, and
-lists each source (path, weight, and its seed, step and command where recorded) under
-``averaged_from``.
+TFV prompt, captions). The averaged adapter keeps every field on which all sources
+agree but those of one run (:data:`RUN_FIELDS`), and lists each source (path, weight,
+and its seed, step and command where recorded) under ``averaged_from``.
 """
 
 from __future__ import annotations
@@ -33,6 +33,9 @@ TENSOR_METHODS = {"normbias": normbias.WEIGHTS, "full": full.WEIGHTS}
 MUST_AGREE = ("method", "base_model", "attention_bias", "mlp_bias", "option_order", "in_context_example",
               "tfv_prompt", "captions", "caption_words")
 SOURCE_FIELDS = ("seed", "step", "command")
+RUN_FIELDS = SOURCE_FIELDS + ("training", "val_loss", "created", "averaged_from")
+"""Fields that describe one training run: never at the top of an average, where they
+would read as the average's own (the first three are kept per source)."""
 
 
 def check_weights(weights: Optional[Sequence[float]], n: int) -> list[float]:
@@ -92,7 +95,7 @@ def average_adapters(adapters: Sequence[str | Path], out: str | Path,
     averaged = {name: tensor.to(torch.float32).contiguous() for name, tensor in sums.items()}
     first = configs[0]
     config = {key: value for key, value in first.items()
-              if key not in ("averaged_from",) and all(c.get(key) == value for c in configs[1:])}
+              if key not in RUN_FIELDS and all(c.get(key) == value for c in configs[1:])}
     config["tensors"] = len(averaged)
     config["trainable_parameters"] = int(sum(t.numel() for t in averaged.values()))
     config["averaged_from"] = [
