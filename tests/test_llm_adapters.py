@@ -209,6 +209,8 @@ def test_average_adapters_refuses_what_cannot_be_averaged(tmp_path, tiny_dir):
         average_adapters([left, left], tmp_path / "out", weights=[1, -1])
     with pytest.raises(ValueError, match="at least two"):
         average_adapters([left], tmp_path / "out")
+    with pytest.raises(ValueError, match="one of the adapters averaged"):
+        average_adapters([left, shuffled], left)  # never over a source
     # another layout: one tensor fewer
     from safetensors.torch import load_file, save_file
 

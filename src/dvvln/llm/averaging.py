@@ -75,6 +75,8 @@ def average_adapters(adapters: Sequence[str | Path], out: str | Path,
     paths = [Path(a) for a in adapters]
     if len(paths) < 2:
         raise ValueError(f"averaging needs at least two adapters, got {len(paths)}")
+    if Path(out).resolve() in {p.resolve() for p in paths}:
+        raise ValueError(f"the output {out} is one of the adapters averaged: write the average elsewhere")
     shares = check_weights(weights, len(paths))
     configs = _configs(paths)
     weights_file = TENSOR_METHODS[configs[0]["method"]]
