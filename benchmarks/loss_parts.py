@@ -42,9 +42,8 @@ def loss_parts(model, tokenizer, records: list[dict], autocast: str) -> dict:
             total = totals.setdefault(part, [0.0, 0])
             total[0] += loss
             total[1] += 1
-    summed = sum(t[0] for t in totals.values())
-    return {"records": len(records), "tokens": sum(t[1] for t in totals.values()),
-            "mean_loss": summed / max(1, sum(t[1] for t in totals.values())),
+    summed, tokens = sum(t[0] for t in totals.values()), sum(t[1] for t in totals.values())
+    return {"records": len(records), "tokens": tokens, "mean_loss": summed / max(1, tokens),
             "parts": {part: {"tokens": n, "mean_loss": s / n, "share_of_loss": s / summed if summed else 0.0}
                       for part, (s, n) in sorted(totals.items())}}
 

@@ -456,6 +456,11 @@ def test_the_adapter_records_its_captions_and_evaluation_warns_on_others(tiny_mo
     result = train(_config(tiny_model, six, tmp_path / "run", steps=1), progress=False, log=lambda _: None)
     meta = json.loads((result.adapter / "adapter_config.json").read_text())
     assert (meta["captions"], meta["caption_words"]) == ("navgpt-summarized", 6)
+    from dvvln.llm.adapters import PROMPT_FIELDS
+    from dvvln.train.adapter import adapter_meta
+
+    # every prompt setting the trainer records is one that averaging checks and eval may read
+    assert set(adapter_meta(records, str(six))) <= set(PROMPT_FIELDS)
     backend = SimpleNamespace(adapter=str(result.adapter), adapter_config=meta)
     with pytest.warns(UserWarning, match=r"cut to 6 words, but this run shows navgpt-summarized captions cut to "
                                          r"12 words: pass --captions navgpt-summarized --caption-words 6"):

@@ -18,6 +18,10 @@ from dvvln.llm.hub import ADAPTER_CONFIG, ModelLoadError
 
 METHODS = {"normbias": normbias, "lora": lora, "full": full}
 
+PROMPT_FIELDS = ("in_context_example", "tfv_prompt", "option_order", "captions", "caption_words")
+"""The fields of ``adapter_config.json`` that say how the adapter's training prompts were
+built (written by ``train.adapter.adapter_meta``; evaluation builds its prompts by them)."""
+
 
 def read_adapter_config(adapter_dir: str | Path) -> dict[str, Any]:
     """Read and validate ``adapter_config.json``; the method is inferred for plain

@@ -11,10 +11,11 @@ and the mean of products is not the product of means, so LoRA adapters are refus
 
 The sources must agree on everything that shapes what the model is given or how it is
 loaded (:data:`MUST_AGREE`): base model, method, the bias layout, and the prompt
-settings that evaluation reads from the adapter (option lettering, in-context example,
-TFV prompt, captions). The averaged adapter keeps every field on which all sources
-agree but those of one run (:data:`RUN_FIELDS`), and lists each source (path, weight,
-and its seed, step and command where recorded) under ``averaged_from``.
+settings that evaluation reads from the adapter (``llm.adapters.PROMPT_FIELDS``:
+option lettering, in-context example, TFV prompt, captions). The averaged adapter
+keeps every field on which all sources agree but those of one run
+(:data:`RUN_FIELDS`), and lists each source (path, weight, and its seed, step and
+command where recorded) under ``averaged_from``.
 """
 
 from __future__ import annotations
@@ -26,12 +27,11 @@ from typing import Optional, Sequence
 import torch
 
 from dvvln.llm import full, normbias
-from dvvln.llm.adapters import read_adapter_config
+from dvvln.llm.adapters import PROMPT_FIELDS, read_adapter_config
 from dvvln.llm.hub import ModelLoadError, read_adapter_tensors, write_tensor_adapter
 
 TENSOR_METHODS = {"normbias": normbias.WEIGHTS, "full": full.WEIGHTS}
-MUST_AGREE = ("method", "base_model", "attention_bias", "mlp_bias", "option_order", "in_context_example",
-              "tfv_prompt", "captions", "caption_words")
+MUST_AGREE = ("method", "base_model", "attention_bias", "mlp_bias") + PROMPT_FIELDS
 SOURCE_FIELDS = ("seed", "step", "command")
 RUN_FIELDS = SOURCE_FIELDS + ("training", "val_loss", "created", "averaged_from")
 """Fields that describe one training run: never at the top of an average, where they
